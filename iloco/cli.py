@@ -1,0 +1,136 @@
+"""The ``iloco`` command line: one sub-command per job, each with examples in its --help."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(
+    name="iloco",
+    help="Real-time visual-inertial SLAM for LiDAR iPhones, and the tools to measure it.",
+    no_args_is_help=True,
+    add_completion=False,
+    rich_markup_mode="markdown",
+)
+console = Console()
+err_console = Console(stderr=True)
+
+_UP_AXES = {
+    "z": (0.0, 0.0, 1.0),
+    "-z": (0.0, 0.0, -1.0),
+    "y": (0.0, 1.0, 0.0),
+    "-y": (0.0, -1.0, 0.0),
+    "x": (1.0, 0.0, 0.0),
+    "-x": (-1.0, 0.0, 0.0),
+}
+
+
+def _fail(message: str) -> None:
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code=2)
+
+
+@app.command("eval")
+def eval_command(
+    reference: Path = typer.Argument(
+        ..., help="Reference trajectory (TUM or KITTI).", exists=True, dir_okay=False
+    ),
+    estimate: Path = typer.Argument(
+        ..., help="Estimated trajectory (TUM or KITTI).", exists=True, dir_okay=False
+    ),
+    align: str = typer.Option("se3", "--align", help="Alignment: se3, sim3 or none."),
+    max_diff: float = typer.Option(
+        0.01, "--max-diff", help="Largest time difference (s) of an associated pair."
+    ),
+    rpe_delta: float = typer.Option(1.0, "--rpe-delta", help="RPE step."),
+    rpe_unit: str = typer.Option("m", "--rpe-unit", help="Unit of the RPE step: frames, m or s."),
+    up: str = typer.Option(
+        "z", "--up", help="The reference's up axis for yaw errors: z, y, -y, ..."
+    ),
+    plot: Path | None = typer.Option(
+        None, "--plot", help="Write a PNG: top view and error over time."
+    ),
+    json_out: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON."),
+    skip_invalid: bool = typer.Option(
+        False, "--skip-invalid", help="Skip unreadable lines (with a warning) instead of failing."
+    ),
+) -> None:
+    """Accuracy of ESTIMATE against REFERENCE: ATE, RPE, and drift at 10, 20, ..., 60 s.
+
+    Poses are associated by timestamp, the estimate is aligned to the reference, and the
+    errors are printed as tables (metres and degrees).
+
+    **Examples**
+
+    - `iloco eval reference.tum trajectory.tum`
+    - `iloco eval gt.tum est.tum --align sim3 --plot eval.png --json metrics.json`
+    - `iloco eval gt.tum est.txt --rpe-delta 10 --rpe-unit frames --up y`
+    """
+    from iloco.eval import evaluate
+    from iloco.eval.align import ALIGN_METHODS
+    from iloco.eval.plot import plot_evaluation
+    from iloco.eval.rpe import DELTA_UNITS
+    from iloco.eval.table import print_evaluation
+    from iloco.trajectory_io import TrajectoryFormatError, read_trajectory
+
+    if align not in ALIGN_METHODS:
+        _fail(f"--align must be one of {', '.join(ALIGN_METHODS)}, not {align!r}")
+    if rpe_unit not in DELTA_UNITS:
+        _fail(f"--rpe-unit must be one of {', '.join(DELTA_UNITS)}, not {rpe_unit!r}")
+    if up not in _UP_AXES:
+        _fail(f"--up must be one of {', '.join(_UP_AXES)}, not {up!r}")
+    try:
+        ref = read_trajectory(reference, skip_invalid=skip_invalid)
+        est = read_trajectory(estimate, skip_invalid=skip_invalid)
+        evaluation = evaluate(ref, est, align, max_diff, rpe_delta, rpe_unit, _UP_AXES[up])
+    except (TrajectoryFormatError, ValueError) as err:
+        _fail(str(err))
+    print_evaluation(evaluation, console)
+    if json_out:
+        json_out.write_text(json.dumps(evaluation.as_dict(), indent=2) + "\n")
+        console.print(f"metrics written to {json_out}")
+    if plot:
+        plot_evaluation(evaluation, plot, up=_UP_AXES[up])
+        console.print(f"plot written to {plot}")
+
+
+@app.command("demo")
+def demo_command(
+    out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),
+    seed: int = typer.Option(0, "--seed", help="Random seed of the simulated odometry."),
+) -> None:
+    """The built-in default job: no phone, no download.
+
+    For now it runs the evaluation chain end to end: a synthetic 60 s walk, an odometry
+    estimate that drifts about 1 %, both written as TUM files, and their accuracy.
+    Once the simulator and the live pipeline land it streams a simulated session through
+    the whole live path.
+
+    **Examples**
+
+    - `iloco demo`
+    - `iloco demo --out /tmp/demo --seed 3`
+    """
+    from iloco.demo import run_demo
+    from iloco.eval.table import print_evaluation
+
+    console.print(
+        "[bold]iloco demo[/]: the simulator and the SLAM pipeline have not landed yet, so this "
+        "evaluates a synthetic drifting odometry against its synthetic ground truth."
+    )
+    result = run_demo(out, seed)
+    print_evaluation(result.evaluation, console)
+    console.print(
+        f"outputs (reference.tum, trajectory.tum, metrics.json, eval.png) in {result.out_dir}/"
+    )
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
