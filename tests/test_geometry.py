@@ -29,9 +29,11 @@ from iloco.geometry import (
 )
 from iloco.types import Intrinsics
 
-unit_vectors = st.lists(
-    st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3
-).filter(lambda v: np.linalg.norm(v) > 1e-3).map(lambda v: np.array(v) / np.linalg.norm(v))
+unit_vectors = (
+    st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3)
+    .filter(lambda v: np.linalg.norm(v) > 1e-3)
+    .map(lambda v: np.array(v) / np.linalg.norm(v))
+)
 
 
 @settings(max_examples=300, deadline=None)
