@@ -16,7 +16,7 @@ app = typer.Typer(
     rich_markup_mode="markdown",
 )
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # errors stay on one line
 
 _UP_AXES = {
     "z": (0.0, 0.0, 1.0),
@@ -95,6 +95,74 @@ def eval_command(
     if plot:
         plot_evaluation(evaluation, plot, up=_UP_AXES[up])
         console.print(f"plot written to {plot}")
+
+
+@app.command("info")
+def info_command(
+    path: Path = typer.Argument(..., help="A session recording (.mcap) or a folder holding one."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
+) -> None:
+    """What a recording holds: duration, streams with rates and counts, resolutions, gaps,
+    size per minute, and whether it has a reference trajectory.
+
+    **Examples**
+
+    - `iloco info session.mcap`
+    - `iloco info runs/session-20261213-101500-1/`
+    - `iloco info session.mcap --json | jq .streams`
+    """
+    from iloco.recording import RecordingError
+    from iloco.recording.info import summarise_session
+
+    target = path
+    if path.is_dir():
+        candidates = sorted(path.glob("*.mcap"))
+        if not candidates:
+            _fail(f"{path}: no .mcap recording in this folder (dataset loaders are not in yet)")
+        target = candidates[0]
+    try:
+        summary = summarise_session(target)
+    except RecordingError as err:
+        _fail(str(err))
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    _print_info(summary)
+
+
+def _print_info(summary: dict) -> None:
+    from rich.table import Table
+
+    meta = summary["metadata"]
+    per_min = summary["size_per_minute_mb"]
+    console.print(
+        f"[bold]{summary['path']}[/]: {summary['kind']}, {summary['duration_s']:.1f} s, "
+        f"{summary['size_bytes'] / 1e6:.1f} MB" + (f" ({per_min:.1f} MB/min)" if per_min else "")
+    )
+    if meta:
+        console.print(
+            "  " + ", ".join(f"{k}={v}" for k, v in meta.items() if not isinstance(v, (dict, list)))
+        )
+    if summary["truncated"]:
+        console.print(
+            f"  [yellow]cut off[/] (read up to the last whole chunk): {summary['truncation']}"
+        )
+    table = Table()
+    for col in ("stream", "count", "rate (Hz)", "resolution", "gaps", "longest gap (s)"):
+        table.add_column(col, justify="left" if col == "stream" else "right")
+    for name, st in summary["streams"].items():
+        rate = st.get("rate_hz")
+        res = st.get("resolution")
+        table.add_row(
+            name,
+            str(st["count"]),
+            f"{rate:.2f}" if rate else "",
+            f"{res[0]}x{res[1]}" if res else "",
+            str(st.get("gaps", "")),
+            f"{st.get('longest_gap_s', 0.0):.3f}" if st.get("gaps") else "",
+        )
+    console.print(table)
+    console.print(f"  reference trajectory: {'yes' if summary['reference_trajectory'] else 'no'}")
 
 
 @app.command("demo")

@@ -54,7 +54,8 @@ def so3_exp(omega: ArrayLike) -> FloatArray:
         b = 0.5 - theta2 / 24.0
     else:
         a = np.sin(theta) / theta
-        b = (1.0 - np.cos(theta)) / theta2
+        # 1 - cos(theta) = 2 sin^2(theta/2), without the cancellation.
+        b = 2.0 * (np.sin(theta / 2.0) / theta) ** 2
     return np.eye(3) + a * K + b * (K @ K)
 
 
@@ -86,11 +87,12 @@ def so3_left_jacobian(omega: ArrayLike) -> FloatArray:
     theta2 = float(omega @ omega)
     theta = np.sqrt(theta2)
     K = skew(omega)
-    if theta < _SMALL_ANGLE:
-        b = 0.5 - theta2 / 24.0
-        c = 1.0 / 6.0 - theta2 / 120.0
+    if theta < 1e-2:
+        # theta - sin(theta) cancels for small angles; the series is exact to double here.
+        b = 0.5 - theta2 / 24.0 + theta2 * theta2 / 720.0
+        c = 1.0 / 6.0 - theta2 / 120.0 + theta2 * theta2 / 5040.0
     else:
-        b = (1.0 - np.cos(theta)) / theta2
+        b = 2.0 * (np.sin(theta / 2.0) / theta) ** 2
         c = (theta - np.sin(theta)) / (theta2 * theta)
     return np.eye(3) + b * K + c * (K @ K)
 
@@ -101,10 +103,13 @@ def so3_left_jacobian_inverse(omega: ArrayLike) -> FloatArray:
     theta2 = float(omega @ omega)
     theta = np.sqrt(theta2)
     K = skew(omega)
-    if theta < _SMALL_ANGLE:
-        d = 1.0 / 12.0 + theta2 / 720.0
+    # (1 - (theta/2) cot(theta/2)) / theta^2 cancels badly for small angles: below 1e-2 the
+    # series is exact to double precision (next term theta^4 / 30240).
+    if theta < 1e-2:
+        d = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0
     else:
-        d = (1.0 - theta * np.sin(theta) / (2.0 * (1.0 - np.cos(theta)))) / theta2
+        half = theta / 2.0
+        d = (1.0 - half * np.cos(half) / np.sin(half)) / theta2
     return np.eye(3) - 0.5 * K + d * (K @ K)
 
 

@@ -74,10 +74,12 @@ def test_skew_is_the_cross_product():
     assert np.allclose(skew(a) @ b, np.cross(a, b))
 
 
-@pytest.mark.parametrize("angle", [0.0, 1e-7, 0.3, 2.0, 3.1])
-def test_left_jacobian_inverse(angle):
+@pytest.mark.parametrize("angle", [0.0, 1e-7, 1e-5, 1e-4, 1e-3, 5e-3, 1e-2, 0.3, 2.0, 3.1])
+def test_left_jacobian_inverse_to_machine_precision(angle):
+    # Small angles are where the closed forms cancel; the product must stay exact there too.
     omega = np.array([0.2, 0.9, -0.4]) / np.linalg.norm([0.2, 0.9, -0.4]) * angle
-    assert np.allclose(so3_left_jacobian(omega) @ so3_left_jacobian_inverse(omega), np.eye(3))
+    product = so3_left_jacobian(omega) @ so3_left_jacobian_inverse(omega)
+    assert np.abs(product - np.eye(3)).max() < 1e-14
 
 
 def test_se3_exp_of_pure_translation_and_pure_rotation():

@@ -84,7 +84,7 @@ def test_round_trip_of_every_stream(tmp_path):
     frames = [e for e in events if isinstance(e, RgbdFrame)]
     samples = [e for e in events if isinstance(e, ImuSample)]
     assert len(frames) == 20 and len(samples) == len(imu)
-    for sample, (t, gyro, acc) in zip(samples, imu):
+    for sample, (t, gyro, acc) in zip(samples, imu, strict=True):
         assert sample.t == t and not sample.gravity_removed
         assert np.array_equal(sample.gyro, gyro) and np.array_equal(sample.accel, acc)  # bit-exact
     for i, f in enumerate(frames):
