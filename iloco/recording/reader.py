@@ -64,6 +64,7 @@ class SessionReader:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self.name = f"iloco recording {self.path}"
         if not self.path.is_file():
             raise RecordingError(f"{self.path}: no such file")
         with open(self.path, "rb") as f:
