@@ -165,6 +165,88 @@ def _print_info(summary: dict) -> None:
     console.print(f"  reference trajectory: {'yes' if summary['reference_trajectory'] else 'no'}")
 
 
+def _parse_blackouts(values: list[str]) -> tuple[tuple[float, float], ...]:
+    out = []
+    for v in values:
+        try:
+            start, length = (float(x) for x in v.split(":"))
+        except ValueError:
+            _fail(f"--blackout takes START:SECONDS, e.g. 20:3, not {v!r}")
+        out.append((start, length))
+    return tuple(out)
+
+
+def _parse_size(value: str, option: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in value.lower().split("x"))
+    except ValueError:
+        _fail(f"{option} takes WIDTHxHEIGHT, e.g. 640x360, not {value!r}")
+    return w, h
+
+
+@app.command("simulate")
+def simulate_command(
+    scenario: str = typer.Argument(
+        "room-loop", help="room-loop, textureless, fast-turns, two-rooms, corridor or long-walk."
+    ),
+    out: Path = typer.Option(Path("session.mcap"), "--out", help="The session file to write."),
+    duration: float = typer.Option(60.0, "--duration", help="Seconds of recording."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: equal seeds give equal sessions."),
+    timing: str = typer.Option(
+        "capture",
+        "--timing",
+        help="capture: true capture stamps; app: the iLoco app's send-time stamps.",
+    ),
+    blackout: list[str] = typer.Option(
+        [], "--blackout", help="START:SECONDS with the camera covered (repeatable)."
+    ),
+    start: int = typer.Option(
+        0, "--start", help="Start variant: another start pose in the same scene."
+    ),
+    size: str = typer.Option("640x360", "--size", help="Colour resolution."),
+    depth_size: str = typer.Option("320x180", "--depth-size", help="Depth resolution."),
+    stationary: float = typer.Option(
+        1.5, "--stationary", help="Seconds standing still at the start (0: moving start)."
+    ),
+) -> None:
+    """Render a simulated LiDAR-iPhone session (colour, depth, IMU, ground truth) to MCAP.
+
+    **Examples**
+
+    - `iloco simulate room-loop --duration 60 --out room.mcap`
+    - `iloco simulate fast-turns --duration 20 --timing app --seed 3 --out fast.mcap`
+    - `iloco simulate textureless --blackout 10:3 --out blind.mcap`
+    """
+    from rich.progress import Progress
+
+    from iloco.sim.session import SimOptions, write_session
+
+    try:
+        options = SimOptions(
+            scenario=scenario,
+            duration=duration,
+            seed=seed,
+            timing=timing,
+            blackouts=_parse_blackouts(blackout),
+            start_variant=start,
+            colour_size=_parse_size(size, "--size"),
+            depth_size=_parse_size(depth_size, "--depth-size"),
+            stationary=stationary,
+        )
+    except ValueError as err:
+        _fail(str(err))
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task(f"simulating {scenario}", total=None)
+
+        def update(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=total)
+
+        write_session(options, out, progress=update)
+    console.print(
+        f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB); see it with `iloco info {out}`"
+    )
+
+
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),

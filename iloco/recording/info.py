@@ -16,6 +16,7 @@ _STREAM_NAMES = {
     s.TOPIC_IMU_RAW: "IMU raw",
     s.TOPIC_DEVICE_MOTION: "IMU device motion",
     s.TOPIC_REFERENCE: "reference poses",
+    s.TOPIC_REFERENCE_IMU: "reference IMU states",
     s.TOPIC_CAMERA_CALIBRATION: "camera calibration",
     s.TOPIC_DEPTH_CALIBRATION: "depth calibration",
 }

@@ -126,6 +126,17 @@ class SessionReader:
         order = np.argsort(t, kind="stable")
         return Trajectory(np.array(t)[order], np.array(poses)[order], {"source": str(self.path)})
 
+    def reference_imu_states(self) -> dict[str, np.ndarray] | None:
+        """The reference IMU states (t, position, orientation xyzw, velocity, biases), if any."""
+        rows = [m.message for m in self.messages() if m.topic == s.TOPIC_REFERENCE_IMU]
+        if not rows:
+            return None
+        rows.sort(key=lambda r: r["t"])
+        keys = ("position", "orientation", "velocity", "gyro_bias", "accel_bias")
+        out = {"t": np.array([r["t"] for r in rows])}
+        out.update({k: np.array([r[k] for r in rows]) for k in keys if k in rows[0]})
+        return out
+
     # --- events ---------------------------------------------------------------------------
 
     def events(self, imu: str = "auto", decode_video: bool = True) -> Iterator[Event]:

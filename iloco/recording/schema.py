@@ -31,6 +31,7 @@ TOPIC_DEPTH_CALIBRATION = "/depth/calibration"
 TOPIC_IMU_RAW = "/imu/raw"
 TOPIC_DEVICE_MOTION = "/imu/device_motion"
 TOPIC_REFERENCE = "/reference/camera"
+TOPIC_REFERENCE_IMU = "/reference/imu_state"
 
 FRAME_CAMERA = "camera"
 FRAME_WORLD = "world"
@@ -67,6 +68,24 @@ DEVICE_MOTION_SCHEMA = {
         "gravity": {"type": "array", "items": {"type": "number"}, "minItems": 3},
     },
     "required": ["t", "user_acceleration", "rotation_rate"],
+}
+
+
+IMU_STATE_SCHEMA = {
+    "title": "iloco.ImuState",
+    "description": "Reference state of the IMU (device frame) in the world: position (m), "
+    "orientation quaternion x, y, z, w (world from device), velocity (m/s, world), gyro bias "
+    "(rad/s) and accelerometer bias (m/s^2, on the specific force). t: seconds.",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number"},
+        "position": {"type": "array", "items": {"type": "number"}},
+        "orientation": {"type": "array", "items": {"type": "number"}},
+        "velocity": {"type": "array", "items": {"type": "number"}},
+        "gyro_bias": {"type": "array", "items": {"type": "number"}},
+        "accel_bias": {"type": "array", "items": {"type": "number"}},
+    },
+    "required": ["t", "position", "orientation"],
 }
 
 

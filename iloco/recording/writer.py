@@ -16,6 +16,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from iloco.geometry import quat_from_rotation
 from iloco.recording import schema as s
 from iloco.types import Intrinsics
 
@@ -159,6 +160,21 @@ class SessionWriter:
         self._add(
             channel, s.TOPIC_REFERENCE, t, s.encode_pose(t, np.asarray(T_world_from_cam, float))
         )
+
+    def write_imu_state(
+        self, t: float, R_world_from_dev, p_world_dev, v_world_dev, gyro_bias, accel_bias
+    ) -> None:
+        """The reference IMU state (pose, velocity, biases), e.g. the simulator's truth."""
+        channel = self._json_channel(s.TOPIC_REFERENCE_IMU, s.IMU_STATE_SCHEMA)
+        payload = {
+            "t": float(t),
+            "position": [float(v) for v in p_world_dev],
+            "orientation": [float(v) for v in quat_from_rotation(np.asarray(R_world_from_dev))],
+            "velocity": [float(v) for v in v_world_dev],
+            "gyro_bias": [float(v) for v in gyro_bias],
+            "accel_bias": [float(v) for v in accel_bias],
+        }
+        self._add(channel, s.TOPIC_REFERENCE_IMU, t, s.encode_json(payload))
 
     # --- lifetime -------------------------------------------------------------------------
 
