@@ -28,8 +28,12 @@ from iloco.sim.scene import build_scene  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "render.json"
 BLUR_POSES = 3
 # A 1/60 s exposure while turning at 1 rad/s: sub-poses 8 ms apart.
-SPIN = np.stack([make_pose(so3_exp([0.0, 1.0 / 60 * (k / (BLUR_POSES - 1) - 0.5), 0.0]))
-                 for k in range(BLUR_POSES)])
+SPIN = np.stack(
+    [
+        make_pose(so3_exp([0.0, 1.0 / 60 * (k / (BLUR_POSES - 1) - 0.5), 0.0]))
+        for k in range(BLUR_POSES)
+    ]
+)
 
 _COLD = """
 import time, numpy as np
@@ -49,8 +53,9 @@ def cold_start_s() -> float:
     """Seconds of the first colour + depth render with an empty numba cache (compiling)."""
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-        out = subprocess.run([sys.executable, "-c", _COLD], env=env, capture_output=True,
-                             text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", _COLD], env=env, capture_output=True, text=True, check=True
+        )
     return float(out.stdout.strip().splitlines()[-1])
 
 
@@ -81,8 +86,11 @@ def rate(fn, poses) -> dict:
         fn(T)
         times.append(time.perf_counter() - t0)
     t = np.array(times)
-    return {"fps_median": float(1 / np.median(t)), "ms_median": float(1e3 * np.median(t)),
-            "ms_p90": float(1e3 * np.percentile(t, 90))}
+    return {
+        "fps_median": float(1 / np.median(t)),
+        "ms_median": float(1e3 * np.median(t)),
+        "ms_p90": float(1e3 * np.percentile(t, 90)),
+    }
 
 
 def main() -> None:
@@ -107,30 +115,43 @@ def main() -> None:
             "depth": rate(lambda T, s=scene: render_depth(s, depth_k, T, rng), poses),
             "colour+depth": rate(both, poses),
             f"colour blur K={BLUR_POSES}": rate(
-                lambda T, s=scene: render_colour(s, colour_k, T @ SPIN,
-                                                 rng), poses),
+                lambda T, s=scene: render_colour(s, colour_k, T @ SPIN, rng), poses
+            ),
         }
     cold = cold_start_s()
     cols = list(next(iter(rows.values())).keys())[1:]
-    print(f"renderer frames/s (median over 30 poses), colour {colour_k.width}x{colour_k.height}, "
-          f"depth {depth_k.width}x{depth_k.height}, one thread")
+    print(
+        f"renderer frames/s (median over 30 poses), colour {colour_k.width}x{colour_k.height}, "
+        f"depth {depth_k.width}x{depth_k.height}, one thread"
+    )
     print(f"{'scene':<12}{'boxes':>6}" + "".join(f"{c:>20}" for c in cols))
     for name, row in rows.items():
-        print(f"{name:<12}{row['boxes']:>6}"
-              + "".join(f"{row[c]['fps_median']:>20.1f}" for c in cols))
-    print(f"first render, empty numba cache (compiling): {cold:.1f} s; "
-          f"with the cache warm: {warm_first:.2f} s")
+        print(
+            f"{name:<12}{row['boxes']:>6}" + "".join(f"{row[c]['fps_median']:>20.1f}" for c in cols)
+        )
+    print(
+        f"first render, empty numba cache (compiling): {cold:.1f} s; "
+        f"with the cache warm: {warm_first:.2f} s"
+    )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({
-        "machine": {"python": platform.python_version(), "cpu": platform.processor()
-                    or platform.machine(), "cores_used": 1},
-        "colour_size": [colour_k.width, colour_k.height],
-        "depth_size": [depth_k.width, depth_k.height],
-        "blur_poses": BLUR_POSES,
-        "cold_start_s": cold,
-        "warm_first_render_s": warm_first,
-        "scenes": rows,
-    }, indent=2))
+    RESULTS.write_text(
+        json.dumps(
+            {
+                "machine": {
+                    "python": platform.python_version(),
+                    "cpu": platform.processor() or platform.machine(),
+                    "cores_used": 1,
+                },
+                "colour_size": [colour_k.width, colour_k.height],
+                "depth_size": [depth_k.width, depth_k.height],
+                "blur_poses": BLUR_POSES,
+                "cold_start_s": cold,
+                "warm_first_render_s": warm_first,
+                "scenes": rows,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {RESULTS}")
 
 

@@ -209,8 +209,7 @@ def _trace(lo, hi, inside, near, n, ox, oy, oz, dx, dy, dz):
 
 
 @_jit
-def _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, tnear, ids,
-           counts):
+def _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, tnear, ids, counts):
     """For each TILE x TILE block of pixels, the boxes that meet its view frustum.
 
     A conservative test (a box is dropped only when it lies wholly outside one of the five
@@ -240,8 +239,13 @@ def _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, 
             a0 = (tx * TILE - 0.5 - cx) / fx
             a1 = (min((tx + 1) * TILE, width) - 0.5 - cx) / fx
             # Inward normals in the camera frame: x >= a0 z, x <= a1 z, y >= b0 z, ...
-            cam = ((1.0, 0.0, -a0), (-1.0, 0.0, a1), (0.0, 1.0, -b0), (0.0, -1.0, b1),
-                   (0.0, 0.0, 1.0))
+            cam = (
+                (1.0, 0.0, -a0),
+                (-1.0, 0.0, a1),
+                (0.0, 1.0, -b0),
+                (0.0, -1.0, b1),
+                (0.0, 0.0, 1.0),
+            )
             for q in range(5):
                 nx, ny, nz = cam[q]
                 for r in range(3):
@@ -274,9 +278,14 @@ def _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, 
 @_jit
 def _tile_buffers(n_tiles, n_boxes):
     """Empty per-tile box lists for :func:`_tiles`."""
-    return (np.empty((n_tiles, n_boxes, 3)), np.empty((n_tiles, n_boxes, 3)),
-            np.empty((n_tiles, n_boxes), np.bool_), np.empty((n_tiles, n_boxes)),
-            np.empty((n_tiles, n_boxes), np.int64), np.empty(n_tiles, np.int64))
+    return (
+        np.empty((n_tiles, n_boxes, 3)),
+        np.empty((n_tiles, n_boxes, 3)),
+        np.empty((n_tiles, n_boxes), np.bool_),
+        np.empty((n_tiles, n_boxes)),
+        np.empty((n_tiles, n_boxes), np.int64),
+        np.empty(n_tiles, np.int64),
+    )
 
 
 @_leaf
@@ -288,8 +297,27 @@ def _face_of(axis, d_axis, inside):
 
 
 @_leaf
-def _shade(px, py, pz, k, axis, nsign, face, ray_len, cos_inc, fx, lo, hi, ftex, fscale,
-           texels, table, nlev, lights, ambient):
+def _shade(
+    px,
+    py,
+    pz,
+    k,
+    axis,
+    nsign,
+    face,
+    ray_len,
+    cos_inc,
+    fx,
+    lo,
+    hi,
+    ftex,
+    fscale,
+    texels,
+    table,
+    nlev,
+    lights,
+    ambient,
+):
     """Lit texture colour at the hit point p on a face of box k with normal nsign * e_axis."""
     # Texture coordinates in metres: u to the viewer's right, v downwards from the top edge.
     if axis == 2:
@@ -351,8 +379,26 @@ def _shade(px, py, pz, k, axis, nsign, face, ray_len, cos_inc, fx, lo, hi, ftex,
 
 
 @_jit
-def _colour_kernel(poses, fx, fy, cx, cy, width, height, lo, hi, inside, ftex, fscale,
-                   texels, table, nlev, lights, ambient, out):
+def _colour_kernel(
+    poses,
+    fx,
+    fy,
+    cx,
+    cy,
+    width,
+    height,
+    lo,
+    hi,
+    inside,
+    ftex,
+    fscale,
+    texels,
+    table,
+    nlev,
+    lights,
+    ambient,
+    out,
+):
     """Mean over the poses of the shaded scene, added into out (H, W, 3) float32."""
     n_poses = poses.shape[0]
     wgt = 1.0 / n_poses
@@ -362,8 +408,9 @@ def _colour_kernel(poses, fx, fy, cx, cy, width, height, lo, hi, inside, ftex, f
     for p in range(n_poses):
         T = poses[p]
         ox, oy, oz = T[0, 3], T[1, 3], T[2, 3]
-        _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, tnear, ids,
-               counts)
+        _tiles(
+            T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, tnear, ids, counts
+        )
         for tile in range(ntx * nty):
             n = counts[tile]
             if n == 0:
@@ -381,8 +428,9 @@ def _colour_kernel(poses, fx, fy, cx, cy, width, height, lo, hi, inside, ftex, f
                     dx = T[0, 0] * xc + T[0, 1] * yc + T[0, 2]
                     dy = T[1, 0] * xc + T[1, 1] * yc + T[1, 2]
                     dz = T[2, 0] * xc + T[2, 1] * yc + T[2, 2]
-                    t, m, axis = _trace(tile_lo, tile_hi, tile_inside, tile_near, n, ox, oy,
-                                        oz, dx, dy, dz)
+                    t, m, axis = _trace(
+                        tile_lo, tile_hi, tile_inside, tile_near, n, ox, oy, oz, dx, dy, dz
+                    )
                     if m < 0:
                         continue
                     k = ids[tile, m]
@@ -390,9 +438,27 @@ def _colour_kernel(poses, fx, fy, cx, cy, width, height, lo, hi, inside, ftex, f
                     nsign = -1.0 if d_axis > 0.0 else 1.0
                     norm = np.sqrt(dx * dx + dy * dy + dz * dz)
                     face = _face_of(axis, d_axis, inside[k])
-                    r, g, b = _shade(ox + t * dx, oy + t * dy, oz + t * dz, k, axis, nsign,
-                                     face, t * norm, abs(d_axis) / norm, fx, lo, hi, ftex,
-                                     fscale, texels, table, nlev, lights, ambient)
+                    r, g, b = _shade(
+                        ox + t * dx,
+                        oy + t * dy,
+                        oz + t * dz,
+                        k,
+                        axis,
+                        nsign,
+                        face,
+                        t * norm,
+                        abs(d_axis) / norm,
+                        fx,
+                        lo,
+                        hi,
+                        ftex,
+                        fscale,
+                        texels,
+                        table,
+                        nlev,
+                        lights,
+                        ambient,
+                    )
                     out[v, u, 0] += wgt * r
                     out[v, u, 1] += wgt * g
                     out[v, u, 2] += wgt * b
@@ -471,8 +537,7 @@ def _grid_kernel(T, fx, fy, cx, cy, lo, hi, inside, z, dist, cosi, box, face):
     ntx = (width + TILE - 1) // TILE
     nty = (height + TILE - 1) // TILE
     tlo, thi, tinside, tnear, ids, counts = _tile_buffers(ntx * nty, lo.shape[0])
-    _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, tnear, ids,
-               counts)
+    _tiles(T, fx, fy, cx, cy, width, height, lo, hi, inside, tlo, thi, tinside, tnear, ids, counts)
     ox, oy, oz = T[0, 3], T[1, 3], T[2, 3]
     for tile in range(ntx * nty):
         v0 = (tile // ntx) * TILE
@@ -489,8 +554,9 @@ def _grid_kernel(T, fx, fy, cx, cy, lo, hi, inside, z, dist, cosi, box, face):
                 dx = T[0, 0] * xc + T[0, 1] * yc + T[0, 2]
                 dy = T[1, 0] * xc + T[1, 1] * yc + T[1, 2]
                 dz = T[2, 0] * xc + T[2, 1] * yc + T[2, 2]
-                t, m, axis = _trace(tile_lo, tile_hi, tile_inside, tile_near, n, ox, oy, oz,
-                                    dx, dy, dz)
+                t, m, axis = _trace(
+                    tile_lo, tile_hi, tile_inside, tile_near, n, ox, oy, oz, dx, dy, dz
+                )
                 if m < 0:
                     z[v, u] = np.nan
                     dist[v, u] = np.nan
@@ -529,10 +595,26 @@ def shade(scene: Scene, intrinsics: Intrinsics, poses_world_from_cam: ArrayLike)
     P = _poses(poses_world_from_cam)
     atlas = _atlas(scene)
     out = np.zeros((intrinsics.height, intrinsics.width, 3), np.float32)
-    _colour_kernel(P, float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
-                   float(intrinsics.cy), intrinsics.width, intrinsics.height, scene.lo,
-                   scene.hi, scene.inside, scene.face_texture, scene.face_scale, atlas.texels,
-                   atlas.table, atlas.levels, scene.lights, float(scene.ambient), out)
+    _colour_kernel(
+        P,
+        float(intrinsics.fx),
+        float(intrinsics.fy),
+        float(intrinsics.cx),
+        float(intrinsics.cy),
+        intrinsics.width,
+        intrinsics.height,
+        scene.lo,
+        scene.hi,
+        scene.inside,
+        scene.face_texture,
+        scene.face_scale,
+        atlas.texels,
+        atlas.table,
+        atlas.levels,
+        scene.lights,
+        float(scene.ambient),
+        out,
+    )
     return out
 
 
@@ -559,8 +641,13 @@ def render_colour(
 
 
 def _hit_arrays(shape: tuple[int, ...]) -> tuple[NDArray, ...]:
-    return (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape, np.int64),
-            np.empty(shape, np.int64))
+    return (
+        np.empty(shape),
+        np.empty(shape),
+        np.empty(shape),
+        np.empty(shape, np.int64),
+        np.empty(shape, np.int64),
+    )
 
 
 def raycast(

@@ -72,9 +72,9 @@ class Scene:
             raise ValueError("face arrays must be (N, 6)")
         if np.any(self.face_scale <= 0):
             raise ValueError("texture scales must be positive")
-        if n and not (0 <= self.face_texture.min() and self.face_texture.max() < len(
-            self.texture_names
-        )):
+        if n and not (
+            0 <= self.face_texture.min() and self.face_texture.max() < len(self.texture_names)
+        ):
             raise ValueError("face texture index out of range")
         if self.lights.ndim != 2 or self.lights.shape[1] != 4:
             raise ValueError("lights must be (L, 4): x, y, z, intensity")
@@ -99,8 +99,10 @@ class Scene:
         outside = np.linalg.norm(np.maximum(np.maximum(lo - flat, flat - hi), 0.0), axis=2)
         within = np.minimum(flat - lo, hi - flat).min(axis=2)
         dist = np.where(self.inside[None], np.where(within >= 0, within, 0.0), outside)
-        return dist.min(axis=1).reshape(p.shape[:-1]) if self.n_boxes else np.full(
-            p.shape[:-1], np.inf
+        return (
+            dist.min(axis=1).reshape(p.shape[:-1])
+            if self.n_boxes
+            else np.full(p.shape[:-1], np.inf)
         )
 
 
@@ -131,12 +133,21 @@ class _Builder:
             names = [texture] * 6
         else:
             names = [texture.get(f, default) for f in range(6)]
-        scales = [scale] * 6 if not isinstance(scale, dict) else [scale.get(f, 1.0) for f in
-                                                                    range(6)]
+        scales = (
+            [scale] * 6 if not isinstance(scale, dict) else [scale.get(f, 1.0) for f in range(6)]
+        )
         self.boxes.append((np.asarray(lo, float), np.asarray(hi, float), inside, names, scales))
 
-    def build(self, name: str, seed: int, set_name: str, regions, waypoints, closed: bool,
-              ambient: float = 0.35) -> Scene:
+    def build(
+        self,
+        name: str,
+        seed: int,
+        set_name: str,
+        regions,
+        waypoints,
+        closed: bool,
+        ambient: float = 0.35,
+    ) -> Scene:
         names = sorted({n for b in self.boxes for n in b[3]})
         index = {n: i for i, n in enumerate(names)}
         allowed = set(texture_set(set_name))
@@ -262,9 +273,7 @@ def _wall(
         b.box(lo, hi, faces, scales, default=default)
 
 
-def _row_of_rooms(
-    b: _Builder, looks: Sequence[_RoomLook], size=ROOM_SIZE
-) -> tuple[list, list]:
+def _row_of_rooms(b: _Builder, looks: Sequence[_RoomLook], size=ROOM_SIZE) -> tuple[list, list]:
     """Rooms side by side along x, joined by doorways; returns (regions, closed path)."""
     sx, sy, sz = size
     default = b.hidden
@@ -283,12 +292,22 @@ def _row_of_rooms(
         if i == n - 1:
             _wall(b, 0, x0 + sx, (0.0, sy), sz, (look.walls["east"], (default, 1.0)))
         else:
-            _wall(b, 0, x0 + sx, (0.0, sy), sz, (look.walls["east"], looks[i + 1].walls["west"]),
-                  door=door)
-        b.box((left, -WALL, -WALL), (right, sy + WALL, 0.0), {5: look.floor[0]},
-              {5: look.floor[1]})
-        b.box((left, -WALL, sz), (right, sy + WALL, sz + WALL), {4: look.ceiling[0]},
-              {4: look.ceiling[1]})
+            _wall(
+                b,
+                0,
+                x0 + sx,
+                (0.0, sy),
+                sz,
+                (look.walls["east"], looks[i + 1].walls["west"]),
+                door=door,
+            )
+        b.box((left, -WALL, -WALL), (right, sy + WALL, 0.0), {5: look.floor[0]}, {5: look.floor[1]})
+        b.box(
+            (left, -WALL, sz),
+            (right, sy + WALL, sz + WALL),
+            {4: look.ceiling[0]},
+            {4: look.ceiling[1]},
+        )
         for lo, hi, faces, scale in look.furniture:
             b.box(np.add(lo, (x0, 0, 0)), np.add(hi, (x0, 0, 0)), faces, scale)
         b.lights.append((x0 + sx / 2, sy / 2, sz - 0.3, 0.8))
@@ -335,8 +354,10 @@ def textureless(seed: int = 0, texture_set: str = "test") -> Scene:
     sx, sy, sz = ROOM_SIZE
     plain = pools.plain
     look = _RoomLook(
-        walls={s: (plain[i % len(plain)], 1.0) for i, s in
-               enumerate(("west", "east", "south", "north"))},
+        walls={
+            s: (plain[i % len(plain)], 1.0)
+            for i, s in enumerate(("west", "east", "south", "north"))
+        },
         floor=(plain[1 % len(plain)], 1.0),
         ceiling=(plain[0], 1.0),
         furniture=[],
@@ -415,8 +436,12 @@ def corridor(seed: int = 0, texture_set: str = "test", length: float = 20.0) -> 
         b.lights.append((float(xc), width / 2, sz - 0.3, 0.8))
     path = [(1.0, 0.8), (length - 1.0, 0.8), (length - 1.0, 1.6), (1.0, 1.6)]
     return b.build(
-        "corridor", seed, texture_set, [(0.0, 0.0, length, width)],
-        [(x, y, CAMERA_HEIGHT) for x, y in path], closed=True,
+        "corridor",
+        seed,
+        texture_set,
+        [(0.0, 0.0, length, width)],
+        [(x, y, CAMERA_HEIGHT) for x, y in path],
+        closed=True,
     )
 
 

@@ -35,11 +35,20 @@ def box_scene() -> Scene:
     lo = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.0]])
     hi = np.array([[4.0, 4.0, 3.0], [2.5, 1.5, 0.5]])
     return Scene(
-        name="box", seed=0, texture_set="test", lo=lo, hi=hi,
+        name="box",
+        seed=0,
+        texture_set="test",
+        lo=lo,
+        hi=hi,
         inside=np.array([True, False]),
-        face_texture=np.zeros((2, 6), np.int64), face_scale=np.ones((2, 6)),
-        texture_names=("noise:0",), lights=np.array([[2.0, 2.0, 2.5, 0.8]]), ambient=0.3,
-        regions=((0.0, 0.0, 4.0, 4.0),), waypoints=np.array([[1.0, 1.0, 1.4]]), closed=False,
+        face_texture=np.zeros((2, 6), np.int64),
+        face_scale=np.ones((2, 6)),
+        texture_names=("noise:0",),
+        lights=np.array([[2.0, 2.0, 2.5, 0.8]]),
+        ambient=0.3,
+        regions=((0.0, 0.0, 4.0, 4.0),),
+        waypoints=np.array([[1.0, 1.0, 1.4]]),
+        closed=False,
     )
 
 
@@ -80,8 +89,10 @@ def test_depth_reprojects_into_a_moved_camera():
     X_cam2 = transform_points(invert_pose(T2), X_world)
     uv2 = project(X_cam2, DEPTH)
     inside = (
-        (uv2[:, 0] > 0) & (uv2[:, 0] < DEPTH.width - 1)
-        & (uv2[:, 1] > 0) & (uv2[:, 1] < DEPTH.height - 1)
+        (uv2[:, 0] > 0)
+        & (uv2[:, 0] < DEPTH.width - 1)
+        & (uv2[:, 1] > 0)
+        & (uv2[:, 1] < DEPTH.height - 1)
     )
     assert inside.sum() > 1000
     uv2, X_cam2, u, v = uv2[inside], X_cam2[inside], u[inside], v[inside]
@@ -137,8 +148,10 @@ def test_scenes_are_closed_and_their_paths_clear(name):
     scene = build_scene(name, seed=0)
     wp = scene.waypoints
     path = np.vstack([wp, wp[:1]]) if scene.closed else wp
-    steps = [np.linspace(p, q, max(2, int(np.linalg.norm(q - p) / 0.05)))
-             for p, q in zip(path[:-1], path[1:], strict=True)]
+    steps = [
+        np.linspace(p, q, max(2, int(np.linalg.norm(q - p) / 0.05)))
+        for p, q in zip(path[:-1], path[1:], strict=True)
+    ]
     assert scene.clearance(np.vstack(steps)).min() >= 0.35
     # From the first waypoint, every ray in every direction hits something.
     for yaw in np.linspace(0, 2 * np.pi, 6, endpoint=False):
