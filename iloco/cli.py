@@ -101,24 +101,43 @@ def eval_command(
 def info_command(
     path: Path = typer.Argument(..., help="A session recording (.mcap) or a folder holding one."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
+    option: list[str] = typer.Option(
+        [], "--option", "-o", help="Loader option KEY=VALUE for dataset folders (repeatable)."
+    ),
 ) -> None:
-    """What a recording holds: duration, streams with rates and counts, resolutions, gaps,
-    size per minute, and whether it has a reference trajectory.
+    """What a recording or dataset holds: duration, streams with rates and counts,
+    resolutions, gaps, size per minute, and whether it has a reference trajectory.
 
     **Examples**
 
     - `iloco info session.mcap`
     - `iloco info runs/session-20261213-101500-1/`
     - `iloco info session.mcap --json | jq .streams`
+    - `iloco info ~/stray/2024-05-01/` (Stray Scanner, 3D Scanner App, ios_logger, TUM RGB-D,
+      EuRoC, plain RGB-D folders, iLoco server .npy)
+    - `iloco info kinect-rgbd-5/ -o fx=518 -o fy=519 -o cx=325.5 -o cy=253.5`
     """
     from iloco.recording import RecordingError
     from iloco.recording.info import summarise_session
+    from iloco.sources import SourceError
+    from iloco.sources.info import summarise_source
+    from iloco.sources.registry import open_source
 
     target = path
-    if path.is_dir():
-        candidates = sorted(path.glob("*.mcap"))
+    if path.is_dir() or path.suffix == ".npy":
+        candidates = sorted(path.glob("*.mcap")) if path.is_dir() else []
         if not candidates:
-            _fail(f"{path}: no .mcap recording in this folder (dataset loaders are not in yet)")
+            try:
+                summary = summarise_source(open_source(path, **_loader_options(option)), path)
+            except SourceError as err:
+                _fail(str(err))
+            if as_json:
+                print(json.dumps(summary, indent=2))
+                return
+            _print_info(summary)
+            for warning in summary["warnings"]:
+                console.print(f"  [yellow]warning:[/] {warning}")
+            return
         target = candidates[0]
     try:
         summary = summarise_session(target)
@@ -128,6 +147,58 @@ def info_command(
         print(json.dumps(summary, indent=2))
         return
     _print_info(summary)
+
+
+def _loader_options(items: list[str]) -> dict:
+    """KEY=VALUE loader options: numbers become floats, a,b,c tuples of floats."""
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            _fail(f"--option takes KEY=VALUE, not {item!r}")
+        try:
+            parts = [float(v) for v in value.split(",")]
+            out[key] = parts[0] if len(parts) == 1 else tuple(parts)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+@app.command("convert")
+def convert_command(
+    source: str = typer.Argument(..., help="Dataset folder, video_data_*.npy, .mcap or KIND:PATH."),
+    out: Path = typer.Argument(..., help="The session file to write (.mcap).", dir_okay=False),
+    duration: float | None = typer.Option(None, "--duration", help="Only the first N seconds."),
+    crf: int = typer.Option(18, "--crf", help="H.264 quality of colour (0 lossless; 18 default)."),
+    option: list[str] = typer.Option(
+        [], "--option", "-o", help="Loader option KEY=VALUE (repeatable): imu=fused, fx=518, ..."
+    ),
+) -> None:
+    """Write any input (Stray Scanner, 3D Scanner App, ios_logger, TUM RGB-D, EuRoC, plain RGB-D
+    folder, iLoco server .npy) as an iloco session; colour becomes H.264, the rest is lossless.
+
+    **Examples**
+
+    - `iloco convert ~/stray/2024-05-01 session.mcap`
+    - `iloco convert iphone-arkit-imu-44s/ ios.mcap -o imu=both`
+    - `iloco convert kinect-rgbd-5/ k.mcap -o fx=518 -o fy=519 -o cx=325.5 -o cy=253.5`
+    """
+    from iloco.sources import SourceError
+    from iloco.sources.convert import convert_to_mcap
+    from iloco.sources.registry import open_source
+
+    if out.suffix != ".mcap":
+        _fail(f"{out}: the output must be a .mcap file")
+    try:
+        src = open_source(source, **_loader_options(option))
+        result = convert_to_mcap(src, out, duration=duration, crf=crf)
+    except (SourceError, ValueError) as err:
+        _fail(str(err))
+    console.print(f"[bold]{out}[/]: {result['frames']} frames from {src.name}")
+    for topic, count in sorted(result["counts"].items()):
+        console.print(f"  {topic}: {count}")
+    for warning in src.metadata.get("warnings", []) + result["notes"]:
+        console.print(f"  [yellow]warning:[/] {warning}")
 
 
 def _print_info(summary: dict) -> None:

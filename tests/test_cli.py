@@ -13,7 +13,7 @@ from iloco.demo import drifting_odometry, walk_loop
 from iloco.trajectory_io import write_kitti, write_tum
 
 runner = CliRunner()
-COMMANDS = ["eval", "info", "demo"]
+COMMANDS = ["eval", "info", "convert", "simulate", "demo"]
 
 
 def test_top_level_help_lists_every_command():

@@ -24,7 +24,8 @@ _STREAM_NAMES = {
 GAP_FACTOR = 3.0
 
 
-def _stream_summary(times: list[float]) -> dict:
+def stream_summary(times: np.ndarray | list[float]) -> dict:
+    """Count, span, mean rate, gaps and repeated stamps of one stream's time stamps."""
     t = np.sort(np.asarray(times))
     out: dict = {"count": int(t.size), "start": float(t[0]), "end": float(t[-1])}
     if t.size > 1:
@@ -36,6 +37,9 @@ def _stream_summary(times: list[float]) -> dict:
         out["longest_gap_s"] = float(gaps.max()) if gaps.size else 0.0
         out["repeated_stamps"] = int(np.sum(dt == 0))
     return out
+
+
+_stream_summary = stream_summary  # the former private name
 
 
 def summarise_session(path: str | Path) -> dict:
@@ -54,7 +58,7 @@ def summarise_session(path: str | Path) -> dict:
             sizes[s.TOPIC_VIDEO] = (msg.width, msg.height)
     streams = {}
     for topic, ts in times.items():
-        entry = {"topic": topic, **_stream_summary(ts)}
+        entry = {"topic": topic, **stream_summary(ts)}
         if topic in sizes:
             entry["resolution"] = list(sizes[topic])
         if topic in encodings:

@@ -6,6 +6,7 @@ was killed (no footer, a half-written last chunk) reads up to its last whole chu
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import itertools
 import json
@@ -154,8 +155,10 @@ class SessionReader:
         heap: list[tuple[float, int, Event]] = []
         order = itertools.count()
         pending: dict[int, _PendingFrame] = {}
-        colour_k: Intrinsics | None = None
-        depth_k: Intrinsics | None = None
+        # Calibrations by time: a frame takes the one current at its own stamp, not the one
+        # current when it is emitted (per-frame intrinsics change with focus).
+        colour_k = _Calibrations()
+        depth_k = _Calibrations()
         latest = -np.inf
 
         def ready(p: _PendingFrame) -> bool:
@@ -168,7 +171,7 @@ class SessionReader:
 
         def emit(key: int) -> None:
             p = pending.pop(key)
-            frame = self._make_frame(p, colour_k, depth_k)
+            frame = self._make_frame(p, colour_k.at(p.t), depth_k.at(p.t))
             if frame is not None:
                 heapq.heappush(heap, (frame.t, next(order), frame))
 
@@ -176,9 +179,9 @@ class SessionReader:
             latest = max(latest, m.t)
             msg = m.message
             if m.topic == s.TOPIC_CAMERA_CALIBRATION:
-                colour_k = s.decode_calibration(msg)
+                colour_k.add(s.stamp_seconds(msg.timestamp), s.decode_calibration(msg))
             elif m.topic == s.TOPIC_DEPTH_CALIBRATION:
-                depth_k = s.decode_calibration(msg)
+                depth_k.add(s.stamp_seconds(msg.timestamp), s.decode_calibration(msg))
             elif m.topic == s.TOPIC_IMU_RAW and imu == "raw":
                 heapq.heappush(
                     heap,
@@ -250,6 +253,25 @@ class SessionReader:
         for m in self.messages():
             counts[m.topic] = counts.get(m.topic, 0) + 1
         return counts
+
+
+class _Calibrations:
+    """Intrinsics over time; the one in force at ``t`` (or the first, before any)."""
+
+    def __init__(self) -> None:
+        self._t: list[float] = []
+        self._k: list[Intrinsics] = []
+
+    def add(self, t: float, k: Intrinsics) -> None:
+        i = bisect.bisect_right(self._t, t)
+        self._t.insert(i, t)
+        self._k.insert(i, k)
+
+    def at(self, t: float) -> Intrinsics | None:
+        if not self._k:
+            return None
+        i = bisect.bisect_right(self._t, t + 1e-9) - 1
+        return self._k[max(i, 0)]
 
 
 def _decode(channel: Channel, schema: Schema | None, data: bytes) -> object | None:
