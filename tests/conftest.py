@@ -28,3 +28,26 @@ def shared_data():
         return path
 
     return get
+
+
+@pytest.fixture(scope="session")
+def simulated(tmp_path_factory):
+    """A function giving the path of a simulated session file, rendered once per test run.
+
+    ``simulated("room-loop", duration=10.0, seed=0, timing="capture", **options)``; the same
+    arguments return the same file, so tests share the (slow) rendering.
+    """
+    from iloco.sim.session import SimOptions, write_session
+
+    cache: dict = {}
+    folder = tmp_path_factory.mktemp("simulated")
+
+    def get(scenario: str = "room-loop", **kwargs) -> Path:
+        options = SimOptions(scenario=scenario, **kwargs)
+        if options not in cache:
+            path = folder / f"{scenario}-{len(cache)}.mcap"
+            write_session(options, path)
+            cache[options] = path
+        return cache[options]
+
+    return get
