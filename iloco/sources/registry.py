@@ -1,7 +1,8 @@
 """Opening any input by its path: the folder's files say which loader reads it.
 
 ``open_source("path")`` detects the kind; ``open_source("kind:path")`` forces it (kinds:
-see :data:`KINDS`). Options (e.g. ``imu="fused"`` for ios_logger, intrinsics for plain RGB-D
+see :data:`KINDS`); ``open_source("sim:room-loop", duration=10)`` simulates (and caches) a
+session. Options (e.g. ``imu="fused"`` for ios_logger, intrinsics for plain RGB-D
 folders) go to the loader's constructor.
 """
 
@@ -71,6 +72,10 @@ def open_source(path_or_spec: str | Path, **options) -> Source:
     """The source at ``path_or_spec`` ("PATH" or "KIND:PATH"), opened with ``options``."""
     text = str(path_or_spec)
     kind, _, rest = text.partition(":")
+    if kind == "sim":
+        from iloco.sources.sim import open_simulated
+
+        return open_simulated(rest or "room-loop", **options)
     if rest and kind in (*KINDS, "mcap"):
         path = Path(rest)
         if not path.exists():

@@ -1,0 +1,55 @@
+"""``sim:SCENARIO`` as a source: a simulated session, rendered once and cached on disk.
+
+The cache lives in ``$ILOCO_CACHE_DIR`` (else ``$XDG_CACHE_HOME/iloco``, else
+``~/.cache/iloco``), keyed by every simulator option and the iloco version, so that a
+changed simulator never serves an old file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, fields
+from pathlib import Path
+
+from iloco import __version__
+from iloco.recording import SessionReader
+from iloco.sources.base import SourceError
+
+
+def cache_dir() -> Path:
+    if os.environ.get("ILOCO_CACHE_DIR"):
+        return Path(os.environ["ILOCO_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "iloco"
+
+
+def open_simulated(scenario: str, **options) -> SessionReader:
+    """The session of ``scenario`` with simulator ``options`` (SimOptions fields)."""
+    from iloco.sim.session import SimOptions, write_session
+
+    known = {f.name for f in fields(SimOptions)}
+    unknown = set(options) - known
+    if unknown:
+        raise SourceError(
+            f"sim:{scenario}: unknown option(s) {', '.join(sorted(unknown))}; "
+            f"known: {', '.join(sorted(known - {'scenario'}))}"
+        )
+    for key in ("seed", "start_variant", "blur_samples"):
+        if key in options:
+            options[key] = int(options[key])
+    try:
+        sim = SimOptions(scenario=scenario, **options)
+    except (TypeError, ValueError) as err:
+        raise SourceError(f"sim:{scenario}: {err}") from None
+    key = json.dumps({"version": __version__, **asdict(sim)}, sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    folder = cache_dir() / "sim"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{scenario}-{digest}.mcap"
+    if not path.exists():
+        partial = path.with_suffix(f".{os.getpid()}.partial")
+        write_session(sim, partial)
+        partial.replace(path)  # atomic: a half-written file is never served
+    return SessionReader(path)

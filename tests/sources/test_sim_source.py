@@ -1,0 +1,28 @@
+"""``sim:SCENARIO`` opens a simulated session, rendered once and then served from the cache."""
+
+import pytest
+
+from iloco.sources import Source, SourceError
+from iloco.sources.registry import open_source
+from iloco.types import RgbdFrame
+
+
+def test_sim_source_renders_once_and_caches(tmp_path, monkeypatch):
+    monkeypatch.setenv("ILOCO_CACHE_DIR", str(tmp_path))
+    src = open_source("sim:room-loop", duration=1.0, seed="3", blur_samples=1)
+    assert isinstance(src, Source) and src.metadata["scenario"] == "room-loop"
+    frames = [e for e in src.events() if isinstance(e, RgbdFrame)]
+    assert len(frames) == 30 and src.reference() is not None
+    files = list((tmp_path / "sim").glob("*.mcap"))
+    assert len(files) == 1
+    mtime = files[0].stat().st_mtime_ns
+    again = open_source("sim:room-loop", duration=1.0, seed=3, blur_samples=1)
+    assert again.path == files[0] and files[0].stat().st_mtime_ns == mtime  # not re-rendered
+
+
+def test_sim_source_rejects_unknown_options(tmp_path, monkeypatch):
+    monkeypatch.setenv("ILOCO_CACHE_DIR", str(tmp_path))
+    with pytest.raises(SourceError, match="unknown option"):
+        open_source("sim:room-loop", speed=3)
+    with pytest.raises(SourceError, match="unknown scenario"):
+        open_source("sim:moon", duration=1.0)
