@@ -318,6 +318,71 @@ def simulate_command(
     )
 
 
+@app.command("run")
+def run_command(
+    source: str = typer.Argument(
+        ..., help="A recording, dataset folder, KIND:PATH or sim:SCENARIO."
+    ),
+    mode: str = typer.Option(
+        "vo", "--mode", help="Front end: imu, vo (RGB-D, ICP fallback) or icp."
+    ),
+    out: Path = typer.Option(Path("iloco-run"), "--out", help="Folder for the outputs."),
+    option: list[str] = typer.Option(
+        [], "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. duration=20."
+    ),
+) -> None:
+    """Estimate the camera trajectory of a source with one front end, and score it.
+
+    Writes trajectory.tum (camera poses, capture time), trajectory.kitti, run.json, and
+    where the source has a reference: reference.tum, metrics.json and eval.png.
+
+    **Examples**
+
+    - `iloco run sim:room-loop -o duration=20 --mode vo --out runs/room`
+    - `iloco run ~/stray/2024-05-01 --mode icp --out runs/stray`
+    - `iloco run iphone-arkit-imu-44s/ --mode imu -o imu=fused`
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from iloco.eval.table import print_evaluation
+    from iloco.run import FRONT_ENDS, run_source
+    from iloco.sources import SourceError
+    from iloco.sources.registry import open_source
+
+    if mode not in FRONT_ENDS:
+        _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
+    try:
+        src = open_source(source, **_loader_options(option))
+    except SourceError as err:
+        _fail(str(err))
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[t]}"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=console, transient=True) as progress:
+        task = progress.add_task(f"{mode} on {src.name}", total=None, t="")
+        first: list[float] = []
+
+        def update(t: float) -> None:
+            first.append(t) if not first else None
+            progress.update(task, t=f"{t - first[0]:.1f} s")
+
+        try:
+            result = run_source(src, mode, out, progress=update)
+        except (SourceError, ValueError) as err:
+            _fail(str(err))
+    states = result.summary["tracking_states"]
+    console.print(
+        f"{result.summary['estimates']} poses, tracking {states}, "
+        f"{result.summary['real_time_factor'] or 0:.1f}x real time"
+    )
+    if result.evaluation is not None:
+        print_evaluation(result.evaluation, console)
+    console.print(f"outputs in {out}/")
+
+
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),
