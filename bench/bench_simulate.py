@@ -28,11 +28,7 @@ from iloco.recording.info import summarise_session
 from iloco.sim.imu import integrate_imu, synthesize_imu
 from iloco.sim.session import SimOptions, plan_session, render_frames, write_session
 from iloco.types import ImuSample, RgbdFrame
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
-    return float(10 * np.log10(255**2 / max(mse, 1e-12)))
+from iloco.video import psnr
 
 
 def main() -> None:

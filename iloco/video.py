@@ -80,3 +80,11 @@ class H264Encoder:
 
     def close(self) -> bytes:
         return b"".join(bytes(p) for p in self._ctx.encode(None))
+
+
+def psnr(image: np.ndarray, reference: np.ndarray) -> float:
+    """Peak signal-to-noise ratio (dB) of an 8-bit picture against its reference."""
+    if image.shape != reference.shape:
+        raise ValueError(f"pictures differ in shape: {image.shape} vs {reference.shape}")
+    mse = float(np.mean((image.astype(np.float64) - reference.astype(np.float64)) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)

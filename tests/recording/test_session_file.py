@@ -13,7 +13,7 @@ import pytest
 from iloco.recording import RecordingError, SessionReader, SessionWriter
 from iloco.recording import schema as s
 from iloco.types import ImuSample, Intrinsics, RgbdFrame
-from iloco.video import H264Encoder
+from iloco.video import H264Encoder, psnr
 
 K = Intrinsics(500.0, 500.0, 159.5, 89.5, 320, 180)
 
@@ -65,11 +65,6 @@ def write_session(path, frames=20, imu_rate=100.0, fps=10.0):
                 w.write_depth(t, depth_map(i), np.full((90, 160), i % 3, np.uint8))
                 w.write_reference_pose(t, np.eye(4) + np.diag([0, 0, 0, 0]) * i)
     return imu
-
-
-def psnr(a, b):
-    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
-    return 10 * np.log10(255**2 / mse)
 
 
 def test_round_trip_of_every_stream(tmp_path):

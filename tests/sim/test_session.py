@@ -13,13 +13,9 @@ from iloco.recording import SessionReader
 from iloco.sim.imu import synthesize_imu
 from iloco.sim.session import SimOptions, plan_session, render_frames, write_session
 from iloco.types import ImuSample, RgbdFrame
+from iloco.video import psnr
 
 SHORT = SimOptions(duration=2.0, seed=4)
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
-    return float(10 * np.log10(255**2 / mse))
 
 
 @pytest.fixture(scope="module")
