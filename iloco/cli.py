@@ -383,6 +383,110 @@ def run_command(
     console.print(f"outputs in {out}/")
 
 
+phone_app = typer.Typer(
+    help="The phone link without a phone: stream a source as the iLoco app would.",
+    no_args_is_help=True,
+)
+app.add_typer(phone_app, name="phone")
+
+
+@app.command("serve")
+def serve_command(
+    host: str = typer.Option("0.0.0.0", "--host", help="Address to listen on."),
+    video_port: int = typer.Option(25005, "--video-port", help="Video + depth port of the app."),
+    imu_port: int = typer.Option(13005, "--imu-port", help="IMU port of the app."),
+    out: Path = typer.Option(Path("sessions"), "--out", help="Folder for session recordings."),
+    allow: str | None = typer.Option(
+        None, "--allow", help="Accept only these phone addresses (comma-separated)."
+    ),
+    idle_timeout: float = typer.Option(
+        5.0, "--idle-timeout", help="A session ends when its streams are silent this long (s)."
+    ),
+    min_free_mb: float = typer.Option(
+        500.0, "--min-free-mb", help="Stop recording (and keep serving) below this free disk."
+    ),
+    status_interval: float = typer.Option(
+        5.0, "--status-interval", help="Seconds between status lines."
+    ),
+) -> None:
+    """Receive the iLoco app's streams and record each session.
+
+    Prints this computer's LAN addresses to type into the app. Each session is recorded to
+    `OUT/session-YYYYmmdd-HHMMSS-N/session.mcap` as it arrives. Stop with Ctrl-C.
+
+    **Examples**
+
+    - `iloco serve`
+    - `iloco serve --out runs --allow 192.168.1.23`
+    - `iloco serve --host 127.0.0.1 --video-port 35005 --imu-port 33005`
+    """
+    import logging
+
+    from rich.logging import RichHandler
+
+    from iloco.phone.server import ServerConfig, serve
+
+    logging.basicConfig(
+        level=logging.INFO, format="%(message)s", handlers=[RichHandler(console=err_console)]
+    )
+    allowed = frozenset(a.strip() for a in allow.split(",") if a.strip()) if allow else None
+    if idle_timeout <= 0 or min_free_mb < 0 or status_interval <= 0:
+        _fail("--idle-timeout and --status-interval must be > 0, --min-free-mb >= 0")
+    config = ServerConfig(
+        host=host,
+        video_port=video_port,
+        imu_port=imu_port,
+        out=out,
+        allow=allowed,
+        idle_timeout=idle_timeout,
+        min_free_bytes=int(min_free_mb * 1e6),
+        status_interval=status_interval,
+    )
+    try:
+        serve(config, console.print)
+    except OSError as err:
+        _fail(f"cannot listen on {host}:{video_port}/{imu_port}: {err}")
+
+
+@phone_app.command("replay")
+def phone_replay_command(
+    source: str = typer.Argument(
+        ..., help="A recording (.mcap or its folder), or any source path."
+    ),
+    host: str = typer.Option("127.0.0.1", "--host", help="The server's address."),
+    video_port: int = typer.Option(25005, "--video-port", help="The server's video port."),
+    imu_port: int = typer.Option(13005, "--imu-port", help="The server's IMU port."),
+    speed: float = typer.Option(1.0, "--speed", help="Pace: 1 real time, 2 twice, 0 flat out."),
+    resolution: str | None = typer.Option(
+        None, "--resolution", help="Video size WxH instead of the app's 1920x1080 (1920x1440)."
+    ),
+) -> None:
+    """Stream SOURCE to `iloco serve` exactly as the iLoco app would.
+
+    H.264 Baseline, one NAL unit per packet, float16 depth, intrinsics relative to 1920x1080
+    and 100 Hz userAcceleration/rotationRate, paced at the source's times.
+
+    **Examples**
+
+    - `iloco phone replay runs/session-20261213-101500-1/`
+    - `iloco phone replay session.mcap --speed 0 --resolution 640x360`
+    - `iloco phone replay sim:room-loop --speed 0`
+    """
+    from iloco.phone.emulator import EmulatorError, replay
+
+    size = _parse_size(resolution, "--resolution") if resolution else None
+    try:
+        stats = replay(source, host, video_port, imu_port, speed, size)
+    except (EmulatorError, ValueError) as err:
+        _fail(str(err))
+    except OSError as err:
+        _fail(f"cannot stream to {host}:{video_port}/{imu_port}: {err}")
+    console.print(
+        f"sent {stats.frames} pictures ({stats.nal_units} NAL units) and {stats.imu} IMU "
+        f"samples, {stats.bytes / 1e6:.1f} MB"
+    )
+
+
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),

@@ -13,7 +13,7 @@ from iloco.demo import drifting_odometry, walk_loop
 from iloco.trajectory_io import write_kitti, write_tum
 
 runner = CliRunner()
-COMMANDS = ["eval", "info", "convert", "simulate", "demo"]
+COMMANDS = ["eval", "info", "convert", "simulate", "run", "serve", "demo"]
 
 
 def test_top_level_help_lists_every_command():
@@ -24,9 +24,9 @@ def test_top_level_help_lists_every_command():
         assert name in out
 
 
-@pytest.mark.parametrize("name", COMMANDS)
+@pytest.mark.parametrize("name", [*COMMANDS, "phone replay"])
 def test_every_command_has_help_with_examples(name):
-    result = runner.invoke(app, [name, "--help"], terminal_width=120)
+    result = runner.invoke(app, [*name.split(), "--help"], terminal_width=120)
     assert result.exit_code == 0
     assert "Examples" in result.output and f"iloco {name}" in result.output
 
