@@ -460,6 +460,9 @@ def phone_replay_command(
     resolution: str | None = typer.Option(
         None, "--resolution", help="Video size WxH instead of the app's 1920x1080 (1920x1440)."
     ),
+    option: list[str] = typer.Option(
+        [], "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. duration=20."
+    ),
 ) -> None:
     """Stream SOURCE to `iloco serve` exactly as the iLoco app would.
 
@@ -470,14 +473,15 @@ def phone_replay_command(
 
     - `iloco phone replay runs/session-20261213-101500-1/`
     - `iloco phone replay session.mcap --speed 0 --resolution 640x360`
-    - `iloco phone replay sim:room-loop --speed 0`
+    - `iloco phone replay sim:room-loop -o duration=20 --speed 0`
     """
     from iloco.phone.emulator import EmulatorError, replay
+    from iloco.sources import SourceError
 
     size = _parse_size(resolution, "--resolution") if resolution else None
     try:
-        stats = replay(source, host, video_port, imu_port, speed, size)
-    except (EmulatorError, ValueError) as err:
+        stats = replay(source, host, video_port, imu_port, speed, size, _loader_options(option))
+    except (EmulatorError, SourceError, ValueError) as err:
         _fail(str(err))
     except OSError as err:
         _fail(f"cannot stream to {host}:{video_port}/{imu_port}: {err}")

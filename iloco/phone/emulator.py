@@ -212,7 +212,7 @@ class PhoneEmulator:
         self.stats.bytes += len(packets)
 
 
-def open_source(spec: str):
+def open_source(spec: str, **options):
     """A source by name: a recording (``.mcap`` or a folder holding one), else whatever
     ``iloco.sources``' registry opens (app folders, datasets, ``KIND:PATH``)."""
     from iloco.recording import SessionReader
@@ -226,7 +226,7 @@ def open_source(spec: str):
         from iloco.sources.registry import open_source as open_any
     except ImportError:
         raise EmulatorError(f"{spec}: not a recording (.mcap)") from None
-    return open_any(spec)
+    return open_any(spec, **options)
 
 
 def source_events(source) -> Iterator[Event]:
@@ -246,8 +246,9 @@ def replay(
     imu_port: int = 13005,
     speed: float = 1.0,
     resolution: tuple[int, int] | None = None,
+    options: dict | None = None,
 ) -> ReplayStats:
-    """``iloco phone replay``: open the source and stream it to the server."""
-    source = open_source(spec)
+    """``iloco phone replay``: open the source (with loader ``options``) and stream it."""
+    source = open_source(spec, **(options or {}))
     emulator = PhoneEmulator(host, video_port, imu_port, speed, resolution)
     return emulator.run(source_events(source))
