@@ -206,8 +206,9 @@ def write_session(
         plan.metadata.update(
             video_time_offset_s=0.0, imu_time_offset_s=0.0, camera_imu_offset_s=0.0
         )
-    # crf 16 keeps the H.264 round trip above 35 dB PSNR with the sensor noise in the picture.
-    encoder = H264Encoder(*o.colour_size, fps=o.fps, keyframe_interval=30, crf=16)
+    # crf 15 keeps the H.264 round trip above 35 dB PSNR, sensor noise and all (crf 16 gave
+    # 35.2 dB at worst over a 60 s room-loop: too close).
+    encoder = H264Encoder(*o.colour_size, fps=o.fps, keyframe_interval=30, crf=15)
     # Interleave by stamp: the file is written in time order, as a live server would see it.
     queue = [(float(s), 1, i) for i, s in enumerate(video_stamp)]
     queue += [(float(s), 0, int(k)) for s, k in zip(imu_stamp, imu_index, strict=True)]
