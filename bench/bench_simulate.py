@@ -27,7 +27,7 @@ from iloco.recording import SessionReader
 from iloco.recording.info import summarise_session
 from iloco.sim.imu import integrate_imu, synthesize_imu
 from iloco.sim.session import SimOptions, plan_session, render_frames, write_session
-from iloco.types import ImuSample, RgbdFrame
+from iloco.types import ImuSample
 from iloco.video import psnr
 
 
@@ -49,20 +49,23 @@ def main() -> None:
         write_s = time.perf_counter() - t0
         summary = summarise_session(path)
 
+        # Compare frame by frame as they stream in: a 60 s session does not fit in memory whole.
         t0 = time.perf_counter()
         reader = SessionReader(path)
-        events = list(reader.events())
-        read_s = time.perf_counter() - t0
-        frames = [e for e in events if isinstance(e, RgbdFrame)]
-        samples = [e for e in events if isinstance(e, ImuSample)]
-
         plan = plan_session(options)
-        psnrs, depth_exact = [], True
-        for got, want in zip(frames, render_frames(plan), strict=True):
-            psnrs.append(psnr(got.colour, want.colour))
+        expected = render_frames(plan)
+        psnrs, depth_exact, samples, n_read = [], True, [], 0
+        for event in reader.events():
+            if isinstance(event, ImuSample):
+                samples.append(event)
+                continue
+            want = next(expected)
+            n_read += 1
+            psnrs.append(psnr(event.colour, want.colour))
             depth_exact &= bool(
-                np.array_equal(got.depth, want.depth.astype(np.float32), equal_nan=True)
+                np.array_equal(event.depth, want.depth.astype(np.float32), equal_nan=True)
             )
+        read_s = time.perf_counter() - t0
         imu = synthesize_imu(plan.motion, 0.0, options.duration, seed=options.seed)
         imu_exact = len(samples) == len(imu) and all(
             np.array_equal(s.gyro, imu.raw_gyro[k])
@@ -93,7 +96,7 @@ def main() -> None:
     results = {
         "scenario": options.scenario,
         "duration_s": options.duration,
-        "frames": len(frames),
+        "frames": n_read,
         "frames_expected": n_frames,
         "imu_samples": len(samples),
         "imu_expected": len(imu),
@@ -108,7 +111,7 @@ def main() -> None:
         "imu_integration_10s_max_deg": integration_deg,
         "simulate_seconds": write_s,
         "simulate_frames_per_s": n_frames / write_s,
-        "read_seconds": read_s,
+        "read_and_compare_seconds": read_s,
         "size_mb": summary["size_bytes"] / 1e6,
         "size_per_minute_mb": summary["size_per_minute_mb"],
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
