@@ -1,0 +1,118 @@
+"""IMU noise figures for GTSAM's preintegration: EuRoC's, the simulator's and a real phone's.
+
+All figures are continuous-time densities, which is what
+``gtsam.PreintegrationCombinedParams`` takes (it divides white noise by ``dt`` and multiplies
+bias walks by ``dt`` itself): white noise in rad/s/sqrt(Hz) and m/s^2/sqrt(Hz), bias random
+walks in rad/s^2/sqrt(Hz) and m/s^3/sqrt(Hz).
+
+**EuRoC** (``EUROC_ADIS16448``): the ADIS16448 figures EuRoC documents for its VI-sensor, as
+they are; the dataset's IMU is a tactical-grade part and the figures fit it.
+
+**Simulator** (``SIM_PHONE``): what :class:`iloco.sim.imu.ImuNoise` draws, twice EuRoC's; the
+simulation has no unmodelled effects, so the estimator may use exactly the truth.
+
+**Real iPhone** (``IPHONE``): phones carry consumer MEMS parts of the Bosch BMI / TDK ICM
+class. Their datasheets give, in order of magnitude: gyro noise density 0.003-0.008 deg/s/sqrt(Hz)
+(BMI160: 0.007, BMI270: 0.008, ICM-42688-P: 0.0028), i.e. 0.5-1.4e-4 rad/s/sqrt(Hz), and
+accelerometer noise density 70-180 ug/sqrt(Hz) (ICM-42688-P: 70, BMI270: 160, BMI160: 180),
+i.e. 0.7-1.8e-3 m/s^2/sqrt(Hz). Datasheets give no bias random walk, only zero-rate offsets
+(about +-0.5 deg/s, +-40 mg) and temperature drifts (about 0.015 deg/s/K, 0.2-1 mg/K), which
+over a minute of a warming phone amount to walks of a few 1e-5 rad/s^2/sqrt(Hz) and a few
+1e-3 m/s^3/sqrt(Hz). We **inflate** all of them (white noise about 8x, walks about 3x)
+for what the model leaves out: uncalibrated scale factors and axis misalignment (0.5-1 %,
+i.e. 5-10 mrad/s at 1 rad/s of hand motion, correlated with the motion), vibration,
+CoreMotion's filtering and resampling, stamp jitter of the app's timer, and, for
+``userAcceleration``, the error of CoreMotion's gravity estimate (1 deg of tilt error reads
+as 0.17 m/s^2 of acceleration, slowly varying: an accelerometer bias walk in all but name).
+Figures that are too small make the smoother trust the IMU over the camera and bend the
+trajectory in turns; too large only costs some of the IMU's smoothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from iloco.geometry import STANDARD_GRAVITY
+
+
+@dataclass(frozen=True)
+class ImuParams:
+    """Continuous-time noise densities of one IMU, and how to hand them to GTSAM."""
+
+    name: str
+    gyro_noise: float  #: rad/s/sqrt(Hz)
+    gyro_bias_walk: float  #: rad/s^2/sqrt(Hz)
+    accel_noise: float  #: m/s^2/sqrt(Hz)
+    accel_bias_walk: float  #: m/s^3/sqrt(Hz)
+    #: Error of integrating velocity into position (m/s/sqrt(Hz)); GTSAM's examples use 1e-4.
+    integration_sigma: float = 1e-4
+
+    def __post_init__(self) -> None:
+        values = (
+            self.gyro_noise,
+            self.gyro_bias_walk,
+            self.accel_noise,
+            self.accel_bias_walk,
+            self.integration_sigma,
+        )
+        if not all(np.isfinite(v) and v > 0 for v in values):
+            raise ValueError(f"IMU noise figures must be positive and finite, got {values}")
+
+    def scaled(self, factor: float) -> ImuParams:
+        """All figures times ``factor`` (to inflate a datasheet for unmodelled effects)."""
+        return ImuParams(
+            f"{self.name} x{factor:g}",
+            self.gyro_noise * factor,
+            self.gyro_bias_walk * factor,
+            self.accel_noise * factor,
+            self.accel_bias_walk * factor,
+            self.integration_sigma,
+        )
+
+    def preintegration(self, gravity_removed: bool = False) -> gtsam.PreintegrationCombinedParams:
+        """GTSAM's parameters, z-up world: real gravity for raw specific force, 0 without.
+
+        With ``gravity_removed`` (the iLoco app's ``userAcceleration``) a sample is the
+        kinematic acceleration itself, which is exactly the specific force of a world with
+        no gravity, so a zero-gravity preintegration integrates it exactly.
+        """
+        g = 0.0 if gravity_removed else STANDARD_GRAVITY
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(g)
+        eye = np.eye(3)
+        p.setGyroscopeCovariance(self.gyro_noise**2 * eye)
+        p.setAccelerometerCovariance(self.accel_noise**2 * eye)
+        p.setIntegrationCovariance(self.integration_sigma**2 * eye)
+        p.setBiasOmegaCovariance(self.gyro_bias_walk**2 * eye)
+        p.setBiasAccCovariance(self.accel_bias_walk**2 * eye)
+        return p
+
+
+#: EuRoC's documented ADIS16448 (the VI-sensor's IMU), unchanged.
+EUROC_ADIS16448 = ImuParams(
+    "EuRoC ADIS16448",
+    gyro_noise=1.6968e-4,
+    gyro_bias_walk=1.9393e-5,
+    accel_noise=2.0e-3,
+    accel_bias_walk=3.0e-3,
+)
+
+#: The simulator's phone (:class:`iloco.sim.imu.ImuNoise`): twice EuRoC's, no inflation.
+SIM_PHONE = ImuParams(
+    "simulated phone (2x ADIS16448)",
+    gyro_noise=3.4e-4,
+    gyro_bias_walk=3.9e-5,
+    accel_noise=4.0e-3,
+    accel_bias_walk=6.0e-3,
+)
+
+#: A real iPhone: datasheet figures of its MEMS class, inflated (see the module docstring).
+IPHONE = ImuParams(
+    "iPhone (consumer MEMS, inflated)",
+    gyro_noise=1.0e-3,
+    gyro_bias_walk=1.0e-4,
+    accel_noise=1.5e-2,
+    accel_bias_walk=1.0e-2,
+)
