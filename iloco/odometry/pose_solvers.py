@@ -1,0 +1,404 @@
+"""Pose from correspondences: the pure functions the RGB-D front end is built from.
+
+Everything here is stateless and works on plain arrays, so that each solver can be tested on
+small synthetic cases:
+
+* :func:`kabsch` — the least-squares rigid transform between two point sets (SVD).
+* :func:`ransac_rigid` — Kabsch inside RANSAC, for 3D-3D matches with outliers.
+* :func:`pnp_ransac` — OpenCV's PnP-RANSAC on 3D-2D matches, as ``T_cam_from_points``.
+* :func:`refine_pose` — Gauss-Newton on reprojection (and optionally depth) residuals with a
+  Huber loss; it also returns the pose covariance from the Jacobian.
+
+Perturbations: :func:`refine_pose` updates ``T_cam_from_ref <- exp(delta) T_cam_from_ref``
+(left, ``delta = (omega, v)``). Then ``T_ref_from_cam <- T_ref_from_cam exp(-delta)``: the
+covariance of ``delta`` is the covariance of ``T_ref_from_cam`` under GTSAM's right
+perturbation, which is what a between factor from the reference to the camera needs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from iloco.geometry import invert_pose, se3_exp, so3_log
+
+FloatArray = NDArray[np.float64]
+
+
+def kabsch(src: ArrayLike, dst: ArrayLike, weights: ArrayLike | None = None) -> FloatArray:
+    """``T_dst_from_src`` minimising ``sum w |R src + t - dst|^2`` (needs 3 non-collinear points).
+
+    The determinant fix keeps the result a rotation even for noisy, nearly planar sets.
+    """
+    P = np.asarray(src, dtype=float)
+    Q = np.asarray(dst, dtype=float)
+    if P.shape != Q.shape or P.ndim != 2 or P.shape[1] != 3 or len(P) < 3:
+        raise ValueError(f"need two (N>=3, 3) point sets, got {P.shape} and {Q.shape}")
+    w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    p0 = w @ P
+    q0 = w @ Q
+    H = (P - p0).T @ ((Q - q0) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d if d != 0 else 1.0]) @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = q0 - R @ p0
+    return T
+
+
+def _kabsch_batch(P: FloatArray, Q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Kabsch for M minimal samples at once: (M, k, 3) x2 -> rotations (M,3,3), shifts (M,3)."""
+    p0 = P.mean(axis=1)
+    q0 = Q.mean(axis=1)
+    H = np.swapaxes(P - p0[:, None], 1, 2) @ (Q - q0[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+    d[d == 0] = 1.0
+    D = np.zeros((len(P), 3, 3))
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = V @ D @ np.swapaxes(U, 1, 2)
+    t = q0 - (R @ p0[:, :, None])[:, :, 0]
+    return R, t
+
+
+@dataclass(frozen=True)
+class RansacResult:
+    """A robust fit: the transform, which inputs agree with it, and how hard it was."""
+
+    T: FloatArray
+    inliers: NDArray[np.bool_]
+    iterations: int
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def ransac_rigid(
+    src: ArrayLike,
+    dst: ArrayLike,
+    threshold: float | ArrayLike = 0.05,
+    max_iterations: int = 200,
+    confidence: float = 0.999,
+    rng: np.random.Generator | None = None,
+) -> RansacResult | None:
+    """``T_dst_from_src`` of 3D-3D matches with outliers (RANSAC on 3-point Kabsch).
+
+    ``threshold`` (m) may be one value or one per match (e.g. growing with depth, as depth
+    noise does). Hypotheses are drawn and scored in batches, so a few hundred cost about a
+    millisecond; the winner is refitted on its inliers. None when fewer than 3 matches or
+    no hypothesis gets 3 inliers.
+    """
+    P = np.asarray(src, dtype=float)
+    Q = np.asarray(dst, dtype=float)
+    n = len(P)
+    if n < 3:
+        return None
+    rng = np.random.default_rng(0) if rng is None else rng
+    thr2 = np.broadcast_to(np.asarray(threshold, dtype=float) ** 2, (n,))
+    best_inl = np.zeros(n, dtype=bool)
+    best_count = 0
+    done = 0
+    needed = max_iterations
+    batch = 64
+    while done < min(needed, max_iterations):
+        m = min(batch, max_iterations - done)
+        # Three distinct indices per hypothesis.
+        idx = (
+            np.argsort(rng.random((m, n)), axis=1)[:, :3] if n < 64 else rng.integers(0, n, (m, 3))
+        )
+        ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+        idx = idx[ok]
+        done += m
+        if len(idx) == 0:
+            continue
+        R, t = _kabsch_batch(P[idx], Q[idx])
+        res = P[None] @ np.swapaxes(R, 1, 2) + (t[:, None] - Q[None])
+        inl = np.sum(res * res, axis=2) < thr2[None]
+        counts = inl.sum(axis=1)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count = int(counts[k])
+            best_inl = inl[k]
+            ratio = best_count / n
+            # Hypotheses needed for `confidence` of one all-inlier sample.
+            p_good = max(ratio**3, 1e-12)
+            needed = int(np.ceil(np.log(1 - confidence) / np.log(1 - p_good))) if p_good < 1 else 1
+    if best_count < 3:
+        return None
+    # Refit on the inliers, then take the inliers of the refit (twice: it settles quickly).
+    T = kabsch(P[best_inl], Q[best_inl])
+    for _ in range(2):
+        res = P @ T[:3, :3].T + T[:3, 3] - Q
+        inl = np.sum(res * res, axis=1) < thr2
+        if inl.sum() < 3:
+            break
+        best_inl = inl
+        T = kabsch(P[best_inl], Q[best_inl])
+    return RansacResult(T, best_inl, done)
+
+
+def pnp_ransac(
+    points: ArrayLike,
+    pixels: ArrayLike,
+    K: ArrayLike,
+    threshold_px: float = 3.0,
+    max_iterations: int = 100,
+    confidence: float = 0.999,
+    T_guess: ArrayLike | None = None,
+) -> RansacResult | None:
+    """``T_cam_from_points`` of 3D points and their pixels (OpenCV's solvePnPRansac, AP3P).
+
+    Pixels must be undistorted (pinhole ``K``). ``T_guess`` is not used by the minimal solver;
+    it only breaks ties: when OpenCV fails, None is returned and the caller keeps its
+    prediction. The inlier mask is recomputed here with ``threshold_px`` so that it means
+    the same as in the rest of the front end.
+    """
+    import cv2
+
+    X = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    x = np.ascontiguousarray(np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
+    if len(X) < 6:
+        return None
+    Km = np.asarray(K, dtype=np.float64)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X,
+            x,
+            Km,
+            None,
+            iterationsCount=int(max_iterations),
+            reprojectionError=float(threshold_px),
+            confidence=float(confidence),
+            flags=cv2.SOLVEPNP_AP3P,
+        )
+    except cv2.error:
+        return None
+    if not ok or inl is None or len(inl) < 4:
+        return None
+    R, _ = cv2.Rodrigues(rvec)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = tvec.ravel()
+    err = reprojection_errors(T, X, x, Km)
+    mask = err < threshold_px
+    del T_guess  # documented: a hint only; AP3P has no use for it
+    return RansacResult(T, mask, int(max_iterations))
+
+
+def reprojection_errors(
+    T_cam_from_points: ArrayLike, points: ArrayLike, pixels: ArrayLike, K: ArrayLike
+) -> FloatArray:
+    """Pixel distance between each point's projection and its pixel (inf behind the camera)."""
+    T = np.asarray(T_cam_from_points, dtype=float)
+    Km = np.asarray(K, dtype=float)
+    Pc = np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+    z = Pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = Km[0, 0] * Pc[:, 0] / z + Km[0, 2]
+        v = Km[1, 1] * Pc[:, 1] / z + Km[1, 2]
+    x = np.asarray(pixels, dtype=float)
+    err = np.hypot(u - x[:, 0], v - x[:, 1])
+    err[~(z > 1e-6)] = np.inf
+    return np.where(np.isfinite(err), err, np.inf)
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The result of :func:`refine_pose`.
+
+    ``covariance`` is 6x6 in ``(omega, v)`` for the left perturbation of ``T_cam_from_ref``
+    (equivalently GTSAM's right perturbation of ``T_ref_from_cam``), scaled by the a
+    posteriori variance factor when the residuals are larger than their stated sigmas.
+    """
+
+    T_cam_from_ref: FloatArray
+    covariance: FloatArray
+    inliers: NDArray[np.bool_]
+    iterations: int
+    initial_rms_px: float
+    final_rms_px: float
+    info: dict = field(default_factory=dict)
+
+
+def _jacobians(Pc: FloatArray, fx: float, fy: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Jacobians w.r.t. a left perturbation ``(omega, v)``: of u (N, 6), v (N, 6), depth (N, 6).
+
+    Written out by hand: for ``p' = exp(delta) p``, ``dp'/d(omega, v) = [-[p']x, I]``.
+    """
+    x, y, z = Pc[:, 0], Pc[:, 1], Pc[:, 2]
+    iz = 1.0 / z
+    xz, yz = x * iz, y * iz
+    n = len(Pc)
+    Ju = np.empty((n, 6))
+    Jv = np.empty((n, 6))
+    Ju[:, 0] = -fx * xz * yz
+    Ju[:, 1] = fx * (1.0 + xz * xz)
+    Ju[:, 2] = -fx * yz
+    Ju[:, 3] = fx * iz
+    Ju[:, 4] = 0.0
+    Ju[:, 5] = -fx * xz * iz
+    Jv[:, 0] = -fy * (1.0 + yz * yz)
+    Jv[:, 1] = fy * xz * yz
+    Jv[:, 2] = fy * xz
+    Jv[:, 3] = 0.0
+    Jv[:, 4] = fy * iz
+    Jv[:, 5] = -fy * yz * iz
+    Jd = np.zeros((n, 6))
+    Jd[:, 0] = y
+    Jd[:, 1] = -x
+    Jd[:, 5] = 1.0
+    return Ju, Jv, Jd
+
+
+def refine_pose(
+    T_cam_from_ref: ArrayLike,
+    points: ArrayLike,
+    pixels: ArrayLike,
+    K: ArrayLike,
+    depths: ArrayLike | None = None,
+    sigma_px: ArrayLike | float = 1.0,
+    depth_sigma: ArrayLike | float = 0.02,
+    huber: float = 1.345,
+    max_iterations: int = 10,
+    inlier_chi: float = 3.0,
+) -> Refinement:
+    """Gauss-Newton on robust (Huber) reprojection residuals, plus depth ones where measured.
+
+    ``points`` are 3D in the reference frame, ``pixels`` their observations in this camera;
+    ``depths`` (NaN where unknown) are this camera's measured depths, which pin the scale of
+    small translations that pixels alone resolve poorly. Residuals are whitened by
+    ``sigma_px`` and ``depth_sigma`` (one value, or one per point: e.g. growing with the
+    pyramid level a keypoint was found at); ``huber`` is the Huber threshold in sigmas, so that
+    outliers left by RANSAC pull with constant, not growing, force. Inliers: points whose
+    whitened pixel error is under ``inlier_chi``.
+    """
+    T = np.array(T_cam_from_ref, dtype=float)
+    X = np.asarray(points, dtype=float).reshape(-1, 3)
+    x = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    Km = np.asarray(K, dtype=float)
+    fx, fy, cx, cy = Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]
+    n = len(X)
+    if n < 3:
+        raise ValueError(f"refinement needs at least 3 points, got {n}")
+    d = np.full(n, np.nan) if depths is None else np.asarray(depths, dtype=float).reshape(-1)
+    has_d = np.isfinite(d)
+    d0 = np.where(has_d, d, 0.0)
+    dsig = np.broadcast_to(np.asarray(depth_sigma, dtype=float), (n,))
+    psig = np.broadcast_to(np.asarray(sigma_px, dtype=float), (n,))
+
+    def residuals(Tc: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        Pc = X @ Tc[:3, :3].T + Tc[:3, 3]
+        front = Pc[:, 2] > 1e-6
+        z = np.where(front, Pc[:, 2], 1.0)
+        ru = (fx * Pc[:, 0] / z + cx - x[:, 0]) / psig
+        rv = (fy * Pc[:, 1] / z + cy - x[:, 1]) / psig
+        rd = np.where(has_d, (Pc[:, 2] - d0) / dsig, 0.0)
+        return Pc, np.stack([ru, rv], 1), rd, front
+
+    def huber_w(e: FloatArray) -> FloatArray:
+        return np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
+
+    def rho(e: FloatArray) -> float:
+        return float(np.sum(np.where(e <= huber, 0.5 * e * e, huber * (e - 0.5 * huber))))
+
+    def cost(r_px: FloatArray, r_d: FloatArray, front: FloatArray) -> float:
+        # Points that fell behind the camera cost as much as the worst allowed outlier.
+        e_px = np.where(front, np.hypot(r_px[:, 0], r_px[:, 1]), 1e3)
+        return rho(e_px) + rho(np.abs(r_d[has_d & front]))
+
+    def normal_equations(Pc, r_px, r_d, w_px, w_d):
+        Ju, Jv, Jd = _jacobians(np.where(w_px[:, None] > 0, Pc, [0.0, 0.0, 1.0]), fx, fy)
+        J = np.concatenate([Ju / psig[:, None], Jv / psig[:, None], Jd / dsig[:, None]])
+        w = np.concatenate([w_px, w_px, w_d])
+        r = np.concatenate([r_px[:, 0], r_px[:, 1], r_d])
+        Jw = J * w[:, None]
+        return Jw.T @ J, Jw.T @ r
+
+    Pc, r_px, r_d, front = residuals(T)
+    initial_rms = float(np.sqrt(np.mean(np.sum((r_px * psig[:, None])[front] ** 2, axis=1))))
+    current = cost(r_px, r_d, front)
+    iterations = 0
+    lam = 1e-6
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported after the loop
+        w_px = huber_w(np.hypot(r_px[:, 0], r_px[:, 1])) * front
+        w_d = huber_w(np.abs(r_d)) * (has_d & front)
+        H, g = normal_equations(Pc, r_px, r_d, w_px, w_d)
+        # Levenberg-style damping keeps a step from a poor start from overshooting.
+        try:
+            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
+        except np.linalg.LinAlgError:
+            break
+        T_new = se3_exp(step) @ T
+        Pc_new, r_px_new, r_d_new, front_new = residuals(T_new)
+        new = cost(r_px_new, r_d_new, front_new)
+        if new <= current:
+            T, Pc, r_px, r_d, front, current = T_new, Pc_new, r_px_new, r_d_new, front_new, new
+            lam = max(lam / 10.0, 1e-9)
+            if np.abs(step).max() < 1e-7:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e4:
+                break
+    # Covariance at the solution from the inliers' Jacobian (the Gauss-Newton Hessian).
+    e_px = np.hypot(r_px[:, 0], r_px[:, 1])
+    inliers = front & (e_px < inlier_chi)
+    depth_in = inliers & has_d & (np.abs(r_d) < inlier_chi)
+    H, _ = normal_equations(Pc, r_px, r_d, inliers.astype(float), depth_in.astype(float))
+    m = 2 * int(inliers.sum()) + int(depth_in.sum())
+    chi2 = float(np.sum(e_px[inliers] ** 2) + np.sum(r_d[depth_in] ** 2))
+    factor = max(chi2 / max(m - 6, 1), 1.0)
+    covariance = pose_covariance(H, factor)
+    e_raw = e_px * psig
+    final_rms = float(np.sqrt(np.mean(e_raw[front] ** 2))) if front.any() else np.inf
+    return Refinement(
+        T,
+        covariance,
+        inliers,
+        iterations,
+        initial_rms,
+        final_rms,
+        {"variance_factor": factor, "depth_residuals": int(depth_in.sum())},
+    )
+
+
+def pose_covariance(information: ArrayLike, variance_factor: float = 1.0) -> FloatArray:
+    """Covariance (6x6, symmetric PSD) from a Gauss-Newton information matrix ``J^T W J``.
+
+    A rank-deficient information matrix (e.g. all points in a line) gets a pseudo-inverse with
+    a large variance in the unobservable directions, never a negative or infinite one.
+    """
+    H = np.asarray(information, dtype=float)
+    H = 0.5 * (H + H.T)
+    vals, vecs = np.linalg.eigh(H)
+    floor = max(float(vals.max()), 1.0) * 1e-12
+    inv = np.where(vals > floor, 1.0 / np.maximum(vals, floor), 1e6)
+    cov = (vecs * inv) @ vecs.T * float(variance_factor)
+    return 0.5 * (cov + cov.T)
+
+
+def relative_motion(T_a: ArrayLike, T_b: ArrayLike) -> tuple[float, float]:
+    """Translation (m) and rotation angle (rad) of ``T_a^-1 T_b``: how far apart two poses are."""
+    D = invert_pose(T_a) @ np.asarray(T_b, dtype=float)
+    return float(np.linalg.norm(D[:3, 3])), float(np.linalg.norm(so3_log(D[:3, :3])))
+
+
+__all__ = [
+    "RansacResult",
+    "Refinement",
+    "kabsch",
+    "pnp_ransac",
+    "pose_covariance",
+    "ransac_rigid",
+    "refine_pose",
+    "relative_motion",
+    "reprojection_errors",
+]

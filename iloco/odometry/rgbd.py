@@ -1,0 +1,707 @@
+"""RGB-D visual odometry: ORB features with LiDAR depth, tracked against a keyframe.
+
+Each colour frame is matched against the current keyframe's map points (its features with
+valid depth, 3D in the keyframe's camera frame). Two robust solvers propose a pose — RANSAC
+Kabsch on 3D-3D matches and PnP-RANSAC on 3D-2D matches — and the one more matches agree
+with is refined by robust Gauss-Newton on reprojection and depth residuals, which also gives
+the covariance the back end needs. Tracking against a keyframe rather than the previous
+frame means that while the camera stays near a keyframe, errors do not add up frame by
+frame. A constant-velocity prediction narrows matching to windows around where the map
+points should appear.
+
+Frames without colour, or with too little texture, go to a fallback aligner (depth ICP)
+against the keyframe's depth; when there is none, or it fails too, the frame is reported
+``LOST`` with the reason, the pose is the prediction, and the next frames try the last
+keyframe again (``RECOVERED`` when they succeed).
+
+World frame: the first keyframe's camera frame (or ``initial_pose`` when given): vision alone
+cannot know gravity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from iloco.geometry import invert_pose, se3_exp, se3_log
+from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.odometry.features import (
+    Features,
+    LshIndex,
+    MatchConfig,
+    OrbConfig,
+    OrbExtractor,
+    match,
+    match_candidates,
+)
+from iloco.odometry.pose_solvers import (
+    pnp_ransac,
+    ransac_rigid,
+    refine_pose,
+    relative_motion,
+    reprojection_errors,
+)
+from iloco.types import Event, Intrinsics, RgbdFrame, Trajectory
+
+FloatArray = NDArray[np.float64]
+
+#: What a fallback aligner is called with: the keyframe's frame, this frame, and the
+#: predicted ``T_ref_from_cur``; it returns ``(T_ref_from_cur, covariance or None, info)``
+#: or None when it cannot align them.
+FrameAligner = Callable[
+    [RgbdFrame, RgbdFrame, FloatArray], "tuple[FloatArray, FloatArray | None, dict] | None"
+]
+
+
+@dataclass(frozen=True)
+class RgbdVoConfig:
+    """The knobs of the RGB-D front end (defaults suit 640x360 colour + 320x180 depth)."""
+
+    orb: OrbConfig = field(default_factory=OrbConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    #: Pictures wider than this are shrunk before ORB (a 1920x1440 JPEG costs 9x more).
+    max_width: int = 640
+    #: Depth accepted at a keypoint (m), and the LiDAR confidence it needs (0, 1 or 2).
+    min_depth: float = 0.1
+    max_depth: float = 8.0
+    min_confidence: int = 1
+    #: A keypoint whose 3x3 depth neighbourhood spreads by more than this fraction of its
+    #: depth sits on an edge, where colour and depth disagree: no depth there.
+    depth_edge: float = 0.04
+    #: Depth noise model for weighting (m): sigma = a + b * z.
+    depth_sigma: tuple[float, float] = (0.005, 0.01)
+    #: RANSAC 3D-3D inlier distance (m): a + b * z.
+    ransac_threshold: tuple[float, float] = (0.02, 0.02)
+    ransac_iterations: int = 200
+    #: PnP-RANSAC and inlier threshold in pixels of the working picture.
+    pnp_threshold_px: float = 3.0
+    pnp_iterations: int = 100
+    sigma_px: float = 1.0
+    #: Huber threshold, in sigmas.
+    huber: float = 2.0
+    refine_iterations: int = 8
+    #: Guided matching: match only within this window (px) around the predicted position.
+    guided: bool = True
+    gate_px: float = 30.0
+    #: Fewer inliers than this (or fewer features) is a tracking failure.
+    min_inliers: int = 20
+    min_features: int = 60
+    #: Motion faster than this between consecutive estimates is implausible (None: no check).
+    max_speed: float | None = 4.0
+    max_angular_rate: float | None = 8.0
+    #: New keyframe when the inliers fall below this fraction of those of the first frame
+    #: tracked against the keyframe (how much of what it could see is still in view) ...
+    keyframe_overlap: float = 0.6
+    #: ... or fewer inliers than this, or the camera moved/turned/waited this far from it.
+    keyframe_min_inliers: int = 80
+    keyframe_translation: float = 0.3
+    keyframe_rotation_deg: float = 15.0
+    keyframe_interval: float = 3.0
+    #: Lost this long (s): start a new keyframe at the predicted pose and go on from there.
+    reinit_after: float = 1.0
+    #: The prediction's velocity decays with this time constant (s) while tracking is lost.
+    lost_velocity_decay: float = 0.3
+    #: Scale on the reported covariance (keyframe tracking is not independent per frame).
+    covariance_scale: float = 1.0
+
+
+@dataclass
+class _FramePrep:
+    """A frame made ready for tracking: features and their depth."""
+
+    frame: RgbdFrame
+    K: Intrinsics  # of the working picture (features' pixel frame)
+    features: Features
+    points: FloatArray  # (N, 3) camera-frame points, NaN where no depth
+    depth: FloatArray  # (N,) depth at each feature, NaN where none
+
+
+@dataclass
+class _Keyframe:
+    t: float
+    T_world_from_kf: FloatArray
+    frame: RgbdFrame
+    K: Intrinsics | None
+    features: Features | None  # only those with depth
+    points: FloatArray  # (M, 3) in the keyframe camera frame
+    index: LshIndex | None
+    #: Inliers of the first frame tracked against this keyframe (the overlap's 100 %).
+    first_inliers: int | None = None
+
+    @property
+    def visual(self) -> bool:
+        return self.index is not None and len(self.points) > 0
+
+
+@dataclass
+class _Track:
+    """What one tracking attempt found."""
+
+    T_kf_from_cur: FloatArray
+    covariance: FloatArray | None
+    inliers: int
+    method: str
+    info: dict
+
+
+def depth_at(
+    uv: FloatArray,
+    K: Intrinsics,
+    frame: RgbdFrame,
+    config: RgbdVoConfig,
+) -> FloatArray:
+    """Depth (m) at pixels ``uv`` of a picture with intrinsics ``K``; NaN where unusable.
+
+    Colour and depth differ in size: pixels map through the intrinsics (same camera, another
+    resolution), not by a fixed factor. Depth is interpolated bilinearly between the four
+    nearest depth pixels (on a slanted wall the nearest pixel alone is millimetres off), and
+    dropped where any of the 3x3 pixels around it lacks depth, has low LiDAR confidence or
+    differs by more than ``depth_edge`` (relative): there colour and depth disagree.
+    """
+    n = len(uv)
+    out = np.full(n, np.nan)
+    if frame.depth is None or n == 0:
+        return out
+    D = frame.depth_intrinsics
+    h, w = frame.depth.shape
+    ud = (uv[:, 0] - K.cx) / K.fx * D.fx + D.cx
+    vd = (uv[:, 1] - K.cy) / K.fy * D.fy + D.cy
+    iu = np.rint(ud).astype(int)
+    iv = np.rint(vd).astype(int)
+    inside = (iu >= 1) & (iu < w - 1) & (iv >= 1) & (iv < h - 1)
+    sel = np.flatnonzero(inside)
+    iu, iv, ud, vd = iu[sel], iv[sel], ud[sel], vd[sel]
+    patch = np.stack(
+        [frame.depth[iv + dv, iu + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], axis=1
+    ).astype(float)
+    good = np.isfinite(patch).all(axis=1)
+    patch = np.where(good[:, None], patch, 1.0)
+    z_mid = patch[:, 4]
+    spread = patch.max(axis=1) - patch.min(axis=1)
+    ok = good & (z_mid >= config.min_depth) & (z_mid <= config.max_depth)
+    ok &= spread <= config.depth_edge * z_mid
+    if frame.confidence is not None and config.min_confidence > 0:
+        conf = np.stack(
+            [frame.confidence[iv + dv, iu + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], 1
+        )
+        ok &= conf.min(axis=1) >= config.min_confidence
+    # Bilinear weights inside the 3x3 patch (the four pixels around (ud, vd)).
+    fu, fv = ud - iu, vd - iv  # in [-0.5, 0.5]
+    u0 = np.where(fu < 0, 0, 1)  # column of the left pixel in the patch
+    v0 = np.where(fv < 0, 0, 1)
+    au = fu - (u0 - 1)  # in [0, 1]: fraction towards the right pixel
+    av = fv - (v0 - 1)
+    rows = np.arange(len(sel))
+
+    def at(dv, du):
+        return patch[rows, (v0 + dv) * 3 + (u0 + du)]
+
+    z = (1 - av) * ((1 - au) * at(0, 0) + au * at(0, 1)) + av * (
+        (1 - au) * at(1, 0) + au * at(1, 1)
+    )
+    out[sel] = np.where(ok, z, np.nan)
+    return out
+
+
+def _predict(T_prev: FloatArray, xi: FloatArray, dt: float) -> FloatArray:
+    """Constant-velocity prediction: ``T_prev exp(xi dt)`` with body-frame velocity ``xi``."""
+    return T_prev @ se3_exp(xi * dt)
+
+
+class IcpAligner:
+    """Depth ICP (:mod:`iloco.odometry.icp`) as a :data:`FrameAligner`.
+
+    The keyframe's depth pyramid is built once and reused for every frame tracked against
+    it. ``min_inliers``/``ok`` and degeneracy come from ICP's own result: a degenerate
+    alignment is accepted (ICP keeps the prediction in the free directions) but flagged.
+    """
+
+    def __init__(self, config=None) -> None:
+        from iloco.odometry import icp  # optional module, imported when used
+
+        self._icp = icp
+        self.config = config or icp.IcpConfig()
+        self._ref_key: int | None = None
+        self._ref_pyramid = None
+
+    def __call__(self, ref: RgbdFrame, cur: RgbdFrame, T_init: FloatArray):
+        if ref.depth is None or cur.depth is None:
+            return None
+        icp, cfg = self._icp, self.config
+        if self._ref_key != id(ref):
+            self._ref_pyramid = icp.prepare(ref.depth, ref.depth_intrinsics, ref.confidence, cfg)
+            self._ref_key = id(ref)
+        cur_pyr = icp.prepare(cur.depth, cur.depth_intrinsics, cur.confidence, cfg)
+        result = icp.icp_align_pyramids(self._ref_pyramid, cur_pyr, T_init, cfg)
+        if not result.ok:
+            return None
+        info = {
+            "inliers": int(result.inliers),
+            "icp_rmse": float(result.rmse),
+            "degenerate": bool(result.degenerate),
+        }
+        return np.asarray(result.T_ref_from_cur, float), np.asarray(result.covariance), info
+
+
+def icp_fallback() -> FrameAligner | None:
+    """HOOK: the depth-ICP aligner when :mod:`iloco.odometry.icp` is there, else None."""
+    try:
+        return IcpAligner()
+    except (ImportError, AttributeError):
+        return None
+
+
+class RgbdOdometry:
+    """The RGB-D visual odometry front end (``mode = "vo"``).
+
+    ``fallback``: what to do with frames vision cannot track — a :data:`FrameAligner`
+    (e.g. depth ICP), another :class:`~iloco.odometry.base.Odometry` (fed every frame; its
+    frame-to-frame motion bridges the gap), ``"auto"`` (ICP when
+    :mod:`iloco.odometry.icp` is installed) or None.
+    """
+
+    mode = "vo"
+
+    def __init__(
+        self,
+        config: RgbdVoConfig | None = None,
+        fallback: FrameAligner | Odometry | str | None = "auto",
+        initial_pose: FloatArray | None = None,
+    ) -> None:
+        self.config = config or RgbdVoConfig()
+        self._extractor = OrbExtractor(self.config.orb)
+        if isinstance(fallback, str):
+            if fallback != "auto":
+                raise ValueError("fallback must be a callable, an Odometry, 'auto' or None")
+            fallback = icp_fallback()
+        self._fallback_odometry: Odometry | None = None
+        self._fallback: FrameAligner | None = None
+        if fallback is not None and hasattr(fallback, "process"):
+            self._fallback_odometry = fallback  # type: ignore[assignment]
+        elif fallback is not None:
+            self._fallback = fallback  # type: ignore[assignment]
+        self._T0 = np.eye(4) if initial_pose is None else np.asarray(initial_pose, float)
+        self._kf: _Keyframe | None = None
+        self._times: list[float] = []
+        self._poses: list[FloatArray] = []
+        self._last_t: float | None = None
+        self._last_T: FloatArray | None = None
+        self._velocity = np.zeros(6)  # body-frame twist (omega, v) per second
+        self._lost_since: float | None = None
+        self._fallback_prev: tuple[float, FloatArray] | None = None
+        self._fallback_now: tuple[float, FloatArray] | None = None
+        #: Per-stage seconds of the last frame (for benchmarks).
+        self.timings: dict[str, float] = {}
+        self.keyframes: list[float] = []
+
+    # -- the Odometry protocol ------------------------------------------------------------
+
+    def process(self, event: Event) -> PoseEstimate | None:
+        """Track one frame; IMU samples are ignored (this front end is vision only)."""
+        if not isinstance(event, RgbdFrame):
+            return None
+        self.timings = {}
+        frame = event
+        self._feed_fallback_odometry(frame)
+        prep = self._prepare(frame)
+        if self._kf is None:
+            return self._initialise(prep)
+        estimate = self._track(prep)
+        if estimate is not None:
+            self._times.append(estimate.t)
+            self._poses.append(estimate.T_world_from_cam)
+        return estimate
+
+    def trajectory(self) -> Trajectory:
+        """Every estimate so far (lost frames included, at their predicted poses)."""
+        poses = np.array(self._poses).reshape(-1, 4, 4)
+        return Trajectory(np.array(self._times), poses, {"mode": self.mode, "source": "rgbd-vo"})
+
+    # -- preparation ----------------------------------------------------------------------
+
+    def _prepare(self, frame: RgbdFrame) -> _FramePrep:
+        clock = _Clock(self.timings)
+        if frame.colour is None:
+            K = frame.intrinsics
+            empty = self._extractor.detect(np.zeros((8, 8), np.uint8))
+            return _FramePrep(frame, K, empty, np.zeros((0, 3)), np.zeros(0))
+        gray = cv2.cvtColor(frame.colour, cv2.COLOR_RGB2GRAY)
+        K = frame.intrinsics
+        if gray.shape[1] > self.config.max_width:
+            w = self.config.max_width
+            h = int(round(gray.shape[0] * w / gray.shape[1]))
+            gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
+            K = K.scaled(w, h)
+        clock("grey")
+        features = self._extractor.detect(gray)
+        clock("orb")
+        z = depth_at(features.uv, K, frame, self.config)
+        points = np.stack(
+            [(features.uv[:, 0] - K.cx) / K.fx * z, (features.uv[:, 1] - K.cy) / K.fy * z, z], 1
+        )
+        clock("depth")
+        return _FramePrep(frame, K, features, points, z)
+
+    def _make_keyframe(self, prep: _FramePrep, T_world: FloatArray) -> _Keyframe:
+        has = np.isfinite(prep.depth)
+        visual = prep.frame.colour is not None and int(has.sum()) >= self.config.min_inliers
+        if visual:
+            feats = prep.features.subset(np.flatnonzero(has))
+            kf = _Keyframe(
+                prep.frame.t,
+                T_world.copy(),
+                prep.frame,
+                prep.K,
+                feats,
+                prep.points[has],
+                LshIndex(feats.descriptors, self.config.match),
+            )
+        else:
+            kf = _Keyframe(
+                prep.frame.t, T_world.copy(), prep.frame, None, None, np.zeros((0, 3)), None
+            )
+        self.keyframes.append(prep.frame.t)
+        return kf
+
+    def _initialise(self, prep: _FramePrep) -> PoseEstimate | None:
+        can_see = prep.frame.colour is not None and np.isfinite(prep.depth).sum() >= max(
+            self.config.min_inliers, 1
+        )
+        if not can_see and (prep.frame.depth is None or not self.has_fallback):
+            return None  # nothing to anchor a map on yet
+        self._kf = self._make_keyframe(prep, self._T0)
+        self._last_t, self._last_T = prep.frame.t, self._T0.copy()
+        self._times.append(prep.frame.t)
+        self._poses.append(self._T0.copy())
+        return PoseEstimate(
+            prep.frame.t,
+            self._T0.copy(),
+            TrackingState.INITIALISING,
+            keyframe=True,
+            inliers=int(np.isfinite(prep.depth).sum()),
+            info={"method": "init", "visual_keyframe": self._kf.visual},
+        )
+
+    @property
+    def has_fallback(self) -> bool:
+        """Whether frames vision cannot track have somewhere to go (ICP or another aligner)."""
+        return self._fallback is not None or self._fallback_odometry is not None
+
+    # -- tracking -------------------------------------------------------------------------
+
+    def _track(self, prep: _FramePrep) -> PoseEstimate | None:
+        cfg = self.config
+        kf = self._kf
+        assert kf is not None and self._last_T is not None and self._last_t is not None
+        t = prep.frame.t
+        dt = t - self._last_t
+        velocity = self._velocity
+        if self._lost_since is not None:
+            velocity = velocity * np.exp(-(t - self._lost_since) / cfg.lost_velocity_decay)
+        T_pred = _predict(self._last_T, velocity, dt)
+        T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_pred
+        trusted = self._lost_since is None
+
+        reasons: list[str] = []
+        track: _Track | None = None
+        if prep.frame.colour is None:
+            reasons.append("no colour")
+        elif len(prep.features) < cfg.min_features:
+            reasons.append(f"too little texture ({len(prep.features)} features)")
+        elif not kf.visual:
+            reasons.append("keyframe has no visual map")
+        else:
+            track, why = self._track_visual(prep, kf, T_kf_from_pred, trusted)
+            if track is None:
+                reasons.append(why)
+        if track is None and self.has_fallback and prep.frame.depth is not None:
+            track, why = self._track_fallback(prep, kf, T_kf_from_pred)
+            if track is None:
+                reasons.append(why)
+        clock = _Clock(self.timings)
+
+        if track is not None:
+            T_new = kf.T_world_from_kf @ track.T_kf_from_cur
+            implausible = self._implausible(T_new, t)
+            if implausible:
+                reasons.append(implausible)
+                track = None
+
+        if track is None:
+            return self._lost(prep, T_pred, "; ".join(reasons))
+
+        state = TrackingState.OK if self._lost_since is None else TrackingState.RECOVERED
+        info = dict(track.info)
+        info["method"] = track.method
+        if reasons:
+            info["vision_failed"] = "; ".join(reasons)
+        if state is TrackingState.RECOVERED:
+            info["lost_for_s"] = t - self._lost_since
+        self._lost_since = None
+        T_world = kf.T_world_from_kf @ track.T_kf_from_cur
+        self._update_motion(T_world, t)
+        covariance = None if track.covariance is None else track.covariance * cfg.covariance_scale
+        estimate = PoseEstimate(
+            t,
+            T_world,
+            state,
+            ref_t=kf.t,
+            T_ref_from_cam=track.T_kf_from_cur,
+            covariance=covariance,
+            inliers=track.inliers,
+            info=info,
+        )
+        if self._needs_keyframe(prep, kf, track, t):
+            self._kf = self._make_keyframe(prep, T_world)
+            estimate = replace(estimate, keyframe=True)
+        clock("keyframe")
+        return estimate
+
+    def _track_visual(
+        self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray, trusted: bool
+    ) -> tuple[_Track | None, str]:
+        cfg = self.config
+        clock = _Clock(self.timings)
+        assert kf.features is not None and kf.index is not None and kf.K is not None
+        # The working pictures of keyframe and frame may differ (focus changes intrinsics):
+        # all pixel maths happens in this frame's picture, with its K.
+        K = prep.K.matrix
+        feats = prep.features
+        pairs = np.zeros((0, 2), np.int64)
+        guided = False
+        if cfg.guided and trusted:
+            T_pred_from_kf = invert_pose(T_kf_from_pred)
+            uv_pred = _project(T_pred_from_kf, kf.points, K)
+            pairs = self._guided_pairs(feats, kf, uv_pred)
+            guided = len(pairs) >= 2 * cfg.min_inliers
+        if not guided:
+            pairs = match(feats.descriptors, kf.index, config=cfg.match)
+        clock("match")
+        n_matches = len(pairs)
+        if n_matches < cfg.min_inliers:
+            return None, f"too few matches ({n_matches})"
+        X_kf = kf.points[pairs[:, 1]]
+        uv = feats.uv[pairs[:, 0]]
+        z_cur = prep.depth[pairs[:, 0]]
+        X_cur = prep.points[pairs[:, 0]]
+
+        # Candidate 1: RANSAC Kabsch on the matches with depth in both frames.
+        candidates: list[tuple[str, FloatArray]] = []
+        both = np.isfinite(z_cur)
+        if both.sum() >= 6:
+            a, b = cfg.ransac_threshold
+            rigid = ransac_rigid(
+                X_cur[both],
+                X_kf[both],
+                threshold=a + b * z_cur[both],
+                max_iterations=cfg.ransac_iterations,
+            )
+            if rigid is not None:
+                candidates.append(("rigid", invert_pose(rigid.T)))  # T_cur_from_kf
+        clock("ransac3d")
+        # Candidate 2: PnP-RANSAC on all matches.
+        pnp = pnp_ransac(
+            X_kf, uv, K, threshold_px=cfg.pnp_threshold_px, max_iterations=cfg.pnp_iterations
+        )
+        if pnp is not None:
+            candidates.append(("pnp", pnp.T))
+        clock("pnp")
+        if not candidates:
+            return None, "no pose hypothesis"
+        # Keep the hypothesis most matches agree with, judged alike for both.
+        scored = []
+        for name, T_c in candidates:
+            err = reprojection_errors(T_c, X_kf, uv, K)
+            scored.append((int((err < cfg.pnp_threshold_px).sum()), name, T_c, err))
+        scored.sort(key=lambda s: -s[0])
+        n_best, method, T_c, err = scored[0]
+        if n_best < cfg.min_inliers:
+            return None, f"too few inliers ({n_best} of {n_matches} matches)"
+        sel = err < 2.0 * cfg.pnp_threshold_px
+        a, b = cfg.depth_sigma
+        # Keypoints found on coarser pyramid levels are located less precisely.
+        level_sigma = cfg.sigma_px * cfg.orb.scale_factor ** feats.octave[pairs[:, 0]]
+        refined = refine_pose(
+            T_c,
+            X_kf[sel],
+            uv[sel],
+            K,
+            depths=z_cur[sel],
+            sigma_px=level_sigma[sel],
+            depth_sigma=a + b * np.nan_to_num(z_cur[sel], nan=1.0),
+            huber=cfg.huber,
+            max_iterations=cfg.refine_iterations,
+            inlier_chi=cfg.pnp_threshold_px / cfg.sigma_px,
+        )
+        err_final = reprojection_errors(refined.T_cam_from_ref, X_kf, uv, K)
+        inliers = int((err_final < cfg.pnp_threshold_px).sum())
+        clock("refine")
+        if inliers < cfg.min_inliers:
+            return None, f"too few inliers after refinement ({inliers})"
+        info = {
+            "matches": n_matches,
+            "guided": guided,
+            "hypothesis": method,
+            "hypothesis_inliers": {name: n for n, name, _, _ in scored},
+            "rms_px": refined.final_rms_px,
+            "initial_rms_px": refined.initial_rms_px,
+            "features": len(feats),
+            "keyframe_points": len(kf.points),
+        }
+        return (
+            _Track(invert_pose(refined.T_cam_from_ref), refined.covariance, inliers, "vo", info),
+            "",
+        )
+
+    def _guided_pairs(self, feats: Features, kf: _Keyframe, uv_pred: FloatArray) -> NDArray:
+        """Matches within ``gate_px`` of each map point's predicted pixel (exact distances)."""
+        cfg = self.config
+        assert kf.features is not None
+        ok = np.isfinite(uv_pred).all(axis=1)
+        if ok.sum() < cfg.min_inliers:
+            return np.zeros((0, 2), np.int64)
+        # Candidate pairs: every feature within the gate of a predicted position. A dense
+        # distance test (features x map points) is cheaper here than a spatial index.
+        tj_ok = np.flatnonzero(ok)
+        pred = uv_pred[tj_ok].astype(np.float32)
+        uv = feats.uv.astype(np.float32)
+        du = uv[:, 0:1] - pred[None, :, 0]
+        dv = uv[:, 1:2] - pred[None, :, 1]
+        qi, k = np.nonzero(du * du + dv * dv < np.float32(cfg.gate_px**2))
+        tj = tj_ok[k]
+        return match_candidates(feats.descriptors, kf.features.descriptors, qi, tj, cfg.match)
+
+    def _track_fallback(
+        self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray
+    ) -> tuple[_Track | None, str]:
+        clock = _Clock(self.timings)
+        if self._fallback is not None:
+            result = self._fallback(kf.frame, prep.frame, T_kf_from_pred)
+            clock("fallback")
+            if result is None:
+                return None, "fallback failed"
+            T, cov, info = result
+            return _Track(T, cov, int(info.get("inliers", 0)), "fallback", info), ""
+        # An Odometry fallback: bridge with its motion from the last frame we placed.
+        if self._fallback_prev is None or self._fallback_now is None or self._last_T is None:
+            return None, "fallback odometry has no motion yet"
+        (t0, A), (t1, B) = self._fallback_prev, self._fallback_now
+        if abs(t1 - prep.frame.t) > 1e-6:
+            return None, "fallback odometry gave no estimate for this frame"
+        T_world = self._last_T @ invert_pose(A) @ B
+        T = invert_pose(kf.T_world_from_kf) @ T_world
+        return _Track(T, None, 0, "fallback-odometry", {"fallback_dt": t1 - t0}), ""
+
+    def _feed_fallback_odometry(self, frame: RgbdFrame) -> None:
+        if self._fallback_odometry is None:
+            return
+        estimate = self._fallback_odometry.process(frame)
+        if estimate is not None and estimate.state in (TrackingState.OK, TrackingState.RECOVERED):
+            # The fallback's previous pose is kept only when it was taken at our last frame.
+            if (
+                self._fallback_now is not None
+                and self._last_t is not None
+                and abs(self._fallback_now[0] - self._last_t) < 1e-6
+            ):
+                self._fallback_prev = self._fallback_now
+            else:
+                self._fallback_prev = None
+            self._fallback_now = (estimate.t, estimate.T_world_from_cam)
+        else:
+            self._fallback_prev = self._fallback_now = None
+
+    def _implausible(self, T_new: FloatArray, t: float) -> str:
+        cfg = self.config
+        assert self._last_T is not None and self._last_t is not None
+        dt = max(t - self._last_t, 1.0 / 60.0)
+        if self._lost_since is not None:
+            dt = max(dt, t - self._lost_since)
+        dist, angle = relative_motion(self._last_T, T_new)
+        if cfg.max_speed is not None and dist / dt > cfg.max_speed:
+            return f"implausible motion ({dist / dt:.1f} m/s)"
+        if cfg.max_angular_rate is not None and angle / dt > cfg.max_angular_rate:
+            return f"implausible motion ({angle / dt:.1f} rad/s)"
+        return ""
+
+    def _update_motion(self, T_world: FloatArray, t: float) -> None:
+        assert self._last_T is not None and self._last_t is not None
+        dt = t - self._last_t
+        if dt > 1e-6:
+            xi = se3_log(invert_pose(self._last_T) @ T_world) / dt
+            self._velocity = xi
+        self._last_T, self._last_t = T_world.copy(), t
+
+    def _lost(self, prep: _FramePrep, T_pred: FloatArray, reason: str) -> PoseEstimate:
+        cfg = self.config
+        t = prep.frame.t
+        if self._lost_since is None:
+            self._lost_since = self._last_t if self._last_t is not None else t
+        info: dict = {"reason": reason or "tracking failed", "lost_since": self._lost_since}
+        keyframe = False
+        # Keep predicting from the last good pose (the prediction is not a measurement).
+        if t - self._lost_since > cfg.reinit_after and (
+            prep.frame.colour is not None and np.isfinite(prep.depth).sum() >= cfg.min_inliers
+        ):
+            # Give up on the old keyframe: a new map starts here, at the predicted pose.
+            self._kf = self._make_keyframe(prep, T_pred)
+            self._last_T, self._last_t = T_pred.copy(), t
+            self._velocity = np.zeros(6)
+            self._lost_since = t
+            info["reinitialised"] = True
+            keyframe = True
+        return PoseEstimate(t, T_pred, TrackingState.LOST, keyframe=keyframe, info=info)
+
+    def _needs_keyframe(self, prep: _FramePrep, kf: _Keyframe, track: _Track, t: float) -> bool:
+        cfg = self.config
+        has_depth = int(np.isfinite(prep.depth).sum())
+        can_be = prep.frame.colour is not None and has_depth >= cfg.min_inliers
+        if not can_be:
+            # Depth-only frames become (ICP) keyframes only when the visual map is far behind.
+            if track.method == "vo" or prep.frame.depth is None:
+                return False
+            dist, angle = relative_motion(np.eye(4), track.T_kf_from_cur)
+            return (
+                dist > cfg.keyframe_translation or np.degrees(angle) > cfg.keyframe_rotation_deg
+            ) and not kf.visual
+        if not kf.visual:
+            return True  # a picture with texture after depth-only keyframes: map it
+        if track.method != "vo":
+            return True
+        if kf.first_inliers is None:
+            kf.first_inliers = track.inliers
+        dist, angle = relative_motion(np.eye(4), track.T_kf_from_cur)
+        return (
+            track.inliers < cfg.keyframe_min_inliers
+            or track.inliers < cfg.keyframe_overlap * (kf.first_inliers or track.inliers)
+            or dist > cfg.keyframe_translation
+            or np.degrees(angle) > cfg.keyframe_rotation_deg
+            or t - kf.t > cfg.keyframe_interval
+        )
+
+
+def _project(T_cam_from_ref: FloatArray, points: FloatArray, K: FloatArray) -> FloatArray:
+    Pc = points @ T_cam_from_ref[:3, :3].T + T_cam_from_ref[:3, 3]
+    z = Pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zi = np.where(z > 1e-6, 1.0 / z, np.nan)
+    return np.stack([K[0, 0] * Pc[:, 0] * zi + K[0, 2], K[1, 1] * Pc[:, 1] * zi + K[1, 2]], 1)
+
+
+class _Clock:
+    """Adds the seconds since the last call to a named stage (per-stage benchmark times)."""
+
+    def __init__(self, into: dict[str, float]) -> None:
+        import time
+
+        self._now = time.perf_counter
+        self._into = into
+        self._t = self._now()
+
+    def __call__(self, stage: str) -> None:
+        t = self._now()
+        self._into[stage] = self._into.get(stage, 0.0) + t - self._t
+        self._t = t
