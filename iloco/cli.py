@@ -494,31 +494,37 @@ def phone_replay_command(
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),
-    seed: int = typer.Option(0, "--seed", help="Random seed of the simulated odometry."),
+    duration: float = typer.Option(10.0, "--duration", help="Seconds of simulated session."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated session."),
 ) -> None:
-    """The built-in default job: no phone, no download.
+    """The built-in default job: the whole phone path, with no phone and no download.
 
-    For now it runs the evaluation chain end to end: a synthetic 60 s walk, an odometry
-    estimate that drifts about 1 %, both written as TUM files, and their accuracy.
-    Once the simulator and the live pipeline land it streams a simulated session through
-    the whole live path.
+    A simulated LiDAR-iPhone session is streamed over loopback TCP exactly as the iLoco app
+    streams it, recorded by the stream server, tracked with RGB-D visual odometry, and
+    scored against the simulator's ground truth.
 
     **Examples**
 
     - `iloco demo`
-    - `iloco demo --out /tmp/demo --seed 3`
+    - `iloco demo --out /tmp/demo --duration 30 --seed 3`
     """
     from iloco.demo import run_demo
     from iloco.eval.table import print_evaluation
 
     console.print(
-        "[bold]iloco demo[/]: the simulator and the SLAM pipeline have not landed yet, so this "
-        "evaluates a synthetic drifting odometry against its synthetic ground truth."
+        "[bold]iloco demo[/]: simulated phone -> loopback TCP -> stream server -> recording -> "
+        "visual odometry -> accuracy. (Visual-inertial fusion and live SLAM are still to come.)"
     )
-    result = run_demo(out, seed)
-    print_evaluation(result.evaluation, console)
+    result = run_demo(out, duration, seed, say=console.print)
+    states = result.run_summary["tracking_states"]
     console.print(
-        f"outputs (reference.tum, trajectory.tum, metrics.json, eval.png) in {result.out_dir}/"
+        f"    tracking: {states}; {result.run_summary['real_time_factor']:.1f}x real time"
+    )
+    if result.evaluation is not None:
+        print_evaluation(result.evaluation, console)
+    console.print(
+        f"outputs in {result.out_dir}/: simulated.mcap, sessions/ (what the server recorded), "
+        "run/ (trajectory.tum, reference.tum, metrics.json, eval.png)"
     )
 
 

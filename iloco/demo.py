@@ -1,94 +1,92 @@
-"""The built-in default job of ``iloco demo``, runnable with no phone and no download.
+"""The built-in default job of ``iloco demo``: the whole phone path, with no phone.
 
-Until the simulator and the SLAM pipeline land, the most complete job that exists is the
-evaluation chain: it makes a ground-truth walk, an odometry estimate that drifts as a
-visual odometry of about 1 % drift would, writes both as TUM files, and evaluates the
-estimate exactly as ``iloco eval`` does. The live-SLAM issue turns this into the whole
-live path (phone emulator -> TCP -> server -> Slam).
+1. The simulator records a room-loop session (colour, LiDAR depth, IMU, ground truth).
+2. The phone emulator streams it over loopback TCP, byte for byte as the iLoco app would,
+   into the stream server, which decodes and records it as it arrives.
+3. RGB-D visual odometry runs on what the server recorded, and its trajectory is scored
+   against the simulator's ground truth, as ``iloco eval`` scores any trajectory.
+
+The fusion and live-SLAM issues turn step 3 into the live visual-inertial SLAM.
 """
 
 from __future__ import annotations
 
-import json
+import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
+from iloco.eval import Evaluation
+from iloco.phone.emulator import PhoneEmulator, source_events
+from iloco.phone.server import ServerConfig, ServerThread
+from iloco.recording import SessionReader
+from iloco.run import run_source
+from iloco.sim.session import SimOptions, write_session
 
-from iloco.eval import Evaluation, evaluate
-from iloco.eval.plot import plot_evaluation
-from iloco.geometry import invert_pose, make_pose, se3_exp
-from iloco.trajectory_io import write_tum
-from iloco.types import Trajectory
+#: Picture size the emulator streams in the demo: the app's 1920x1080 costs too much time to
+#: encode on a small machine for a first try; `iloco phone replay` streams it full size.
+DEMO_RESOLUTION = (640, 360)
 
 
-@dataclass(frozen=True)
+@dataclass
 class DemoResult:
     out_dir: Path
-    evaluation: Evaluation
+    sent: dict
+    recorded: dict
+    evaluation: Evaluation | None
+    run_summary: dict
 
 
-def walk_loop(duration: float = 60.0, rate: float = 30.0, speed: float = 0.7) -> Trajectory:
-    """A camera carried around a rounded 4 x 3 m rectangle at walking speed, 1.4 m high.
-
-    The camera (OpenCV axes) looks along the direction of travel, z-up world.
-    """
-    t = np.arange(0.0, duration, 1.0 / rate)
-    a, b, n = 2.0, 1.5, 6.0  # superellipse half-axes (m) and exponent: a rounded rectangle
-    # Arc length of the superellipse, to walk it at constant speed.
-    phi = np.linspace(0.0, 2 * np.pi, 20001)
-
-    def curve(p: np.ndarray) -> np.ndarray:
-        c, s = np.cos(p), np.sin(p)
-        return np.stack(
-            [a * np.sign(c) * np.abs(c) ** (2 / n), b * np.sign(s) * np.abs(s) ** (2 / n)]
-        )
-
-    xy = curve(phi)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=1), axis=0))])
-    s = (speed * t) % arc[-1]
-    p = np.interp(s, arc, phi)
-    pos = curve(p).T
-    ahead = curve(np.interp((s + 0.3) % arc[-1], arc, phi)).T
-    heading = np.arctan2(ahead[:, 1] - pos[:, 1], ahead[:, 0] - pos[:, 0])
-    bob = 0.02 * np.sin(2 * np.pi * 2.0 * t)
-    poses = np.empty((len(t), 4, 4))
-    for k in range(len(t)):
-        forward = np.array([np.cos(heading[k]), np.sin(heading[k]), 0.0])
-        left = np.array([-forward[1], forward[0], 0.0])
-        # Camera axes in the world: x right (-left), y down (-z), z forward.
-        R = np.stack([-left, np.array([0.0, 0.0, -1.0]), forward], axis=1)
-        poses[k] = make_pose(R, [pos[k, 0], pos[k, 1], 1.4 + bob[k]])
-    return Trajectory(t, poses)
-
-
-def drifting_odometry(truth: Trajectory, seed: int = 0, drift: float = 0.01) -> Trajectory:
-    """Chain the true relative motions with noise scaled to the step, as odometry does."""
-    rng = np.random.default_rng(seed)
-    poses = [truth.poses[0].copy()]
-    bias = rng.normal(0.0, drift / np.sqrt(3.0), 3)  # a systematic part, as real VO has
-    for k in range(1, len(truth)):
-        step = invert_pose(truth.poses[k - 1]) @ truth.poses[k]
-        length = float(np.linalg.norm(step[:3, 3]))
-        noise = np.concatenate(
-            [
-                rng.normal(0.0, 0.002 * length + 1e-4, 3),
-                bias * length + rng.normal(0, 0.2 * drift * length, 3),
-            ]
-        )
-        poses.append(poses[-1] @ step @ se3_exp(noise))
-    # Time stamps of a real estimate never line up exactly with the reference.
-    return Trajectory(truth.timestamps + 0.002, np.array(poses))
-
-
-def run_demo(out_dir: str | Path = "iloco-demo", seed: int = 0) -> DemoResult:
+def run_demo(
+    out_dir: str | Path = "iloco-demo",
+    duration: float = 10.0,
+    seed: int = 0,
+    say: Callable[[str], None] = print,
+) -> DemoResult:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    truth = walk_loop()
-    estimate = drifting_odometry(truth, seed)
-    write_tum(out / "reference.tum", truth, header="iloco demo: synthetic ground truth")
-    write_tum(out / "trajectory.tum", estimate, header="iloco demo: drifting odometry")
-    evaluation = evaluate(truth, estimate, align="se3")
-    (out / "metrics.json").write_text(json.dumps(evaluation.as_dict(), indent=2) + "\n")
-    plot_evaluation(evaluation, out / "eval.png")
-    return DemoResult(out, evaluation)
+    simulated = out / "simulated.mcap"
+    say(f"1/3 simulating {duration:g} s of room-loop (seed {seed}) -> {simulated}")
+    write_session(SimOptions(duration=duration, seed=seed), simulated)
+    truth = SessionReader(simulated)
+
+    say("2/3 streaming it over loopback TCP as the iLoco app would, into `iloco serve`")
+    logging.getLogger("iloco.phone").setLevel(logging.WARNING)
+    config = ServerConfig(
+        host="127.0.0.1",
+        video_port=0,
+        imu_port=0,
+        out=out / "sessions",
+        idle_timeout=1.0,
+        min_free_bytes=0,
+        status_interval=3600.0,
+    )
+    server = ServerThread(config).start()
+    try:
+        emulator = PhoneEmulator(
+            "127.0.0.1",
+            server.server.video_port,
+            server.server.imu_port,
+            speed=0.0,
+            resolution=DEMO_RESOLUTION,
+        )
+        stats = emulator.run(source_events(truth))
+        records = server.wait_finished(1, timeout=60.0)
+    finally:
+        server.stop()
+    record = records[0]
+    recorded = SessionReader(record.path)
+    counts = recorded.topics()
+    sent = {"pictures": stats.frames, "imu": stats.imu, "nal_units": stats.nal_units}
+    received = {
+        "pictures": counts.get("/camera/h264", 0),
+        "imu": counts.get("/imu/device_motion", 0),
+    }
+    say(
+        f"    sent {sent['pictures']} pictures and {sent['imu']} IMU samples; the server "
+        f"recorded {received['pictures']} and {received['imu']} to {record.path}"
+    )
+
+    say("3/3 RGB-D visual odometry on the recorded session, scored against the ground truth")
+    result = run_source(recorded, "vo", out / "run", reference=truth.reference())
+    return DemoResult(out, sent, received, result.evaluation, result.summary)

@@ -63,8 +63,12 @@ def run_source(
     out_dir: str | Path,
     front_end: Odometry | None = None,
     progress: Callable[[float], None] | None = None,
+    reference: Trajectory | None = None,
 ) -> RunResult:
-    """Run ``mode``'s front end over every event of ``source``; write the outputs."""
+    """Run ``mode``'s front end over every event of ``source``; write the outputs.
+
+    ``reference`` overrides the source's own (e.g. a live recording of a simulated session).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     odometry = front_end or make_front_end(mode)
@@ -108,7 +112,8 @@ def run_source(
         },
     }
     evaluation = None
-    reference = source.reference()
+    if reference is None:
+        reference = source.reference()
     if reference is not None:
         write_tum(out / "reference.tum", reference, header="reference camera poses")
         try:

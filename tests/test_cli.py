@@ -6,10 +6,10 @@ import sys
 
 import numpy as np
 import pytest
+from synthetic_trajectories import drifting_odometry, walk_loop
 from typer.testing import CliRunner
 
 from iloco.cli import app
-from iloco.demo import drifting_odometry, walk_loop
 from iloco.trajectory_io import write_kitti, write_tum
 
 runner = CliRunner()
@@ -96,11 +96,16 @@ def test_eval_refuses_an_unknown_alignment(tmp_path):
     assert result.exit_code == 2 and "se3, sim3, none" in result.output
 
 
-def test_demo_writes_its_outputs_and_they_are_accurate(tmp_path):
-    result = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=150)
+def test_demo_runs_the_phone_path_and_scores_it(tmp_path):
+    out = tmp_path / "demo"
+    result = runner.invoke(app, ["demo", "--out", str(out), "--duration", "3"], terminal_width=150)
     assert result.exit_code == 0, result.output
-    assert "have not landed" in result.output  # it says plainly what it does
-    metrics = json.loads((tmp_path / "demo" / "metrics.json").read_text())
-    # The demo's odometry drifts about 1 % of 42 m: ATE of a few cm, not zero, not metres.
-    assert 0.003 < metrics["ate"]["rmse"] < 0.2
-    assert (tmp_path / "demo" / "reference.tum").exists()
+    assert "loopback TCP" in result.output  # it says plainly what it does
+    # Every picture and IMU sample the emulator sent reached the server's recording.
+    assert "sent 90 pictures and 300 IMU samples; the server recorded 90 and 300" in (
+        " ".join(result.output.split())
+    )
+    assert len(list((out / "sessions").glob("session-*/session.mcap"))) == 1
+    metrics = json.loads((out / "run" / "metrics.json").read_text())
+    assert metrics["matched"] >= 85
+    assert metrics["ate"]["rmse"] < 0.05  # 3 s of visual odometry in a textured room
