@@ -324,21 +324,27 @@ def run_command(
         ..., help="A recording, dataset folder, KIND:PATH or sim:SCENARIO."
     ),
     mode: str = typer.Option(
-        "vo", "--mode", help="Front end: imu, vo (RGB-D, ICP fallback) or icp."
+        "fused",
+        "--mode",
+        help="fused (visual front end + IMU in GTSAM), imu, vo (RGB-D, ICP fallback) or icp.",
     ),
     out: Path = typer.Option(Path("iloco-run"), "--out", help="Folder for the outputs."),
     option: list[str] = typer.Option(
         [], "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. duration=20."
     ),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="YAML overlay of the fused mode's settings."
+    ),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
-    Writes trajectory.tum (camera poses, capture time), trajectory.kitti, run.json, and
-    where the source has a reference: reference.tum, metrics.json and eval.png.
+    Writes trajectory.tum (camera poses, capture time on the IMU clock), trajectory.kitti,
+    run.json, and where the source has a reference: reference.tum, metrics.json and eval.png.
+    The fused mode also writes trajectory_online.tum, timings.json and config.yaml.
 
     **Examples**
 
-    - `iloco run sim:room-loop -o duration=20 --mode vo --out runs/room`
+    - `iloco run sim:room-loop -o duration=20 -o timing=app --out runs/room`
     - `iloco run ~/stray/2024-05-01 --mode icp --out runs/stray`
     - `iloco run iphone-arkit-imu-44s/ --mode imu -o imu=fused`
     """
@@ -351,6 +357,16 @@ def run_command(
 
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
+    slam_config = None
+    if config is not None:
+        from pydantic import ValidationError
+
+        from iloco.config import load_config
+
+        try:
+            slam_config = load_config(config)
+        except (OSError, ValueError, ValidationError) as err:
+            _fail(f"{config}: {err}")
     try:
         src = open_source(source, **_loader_options(option))
     except SourceError as err:
@@ -370,7 +386,7 @@ def run_command(
             progress.update(task, t=f"{t - first[0]:.1f} s")
 
         try:
-            result = run_source(src, mode, out, progress=update)
+            result = run_source(src, mode, out, progress=update, config=slam_config)
         except (SourceError, ValueError) as err:
             _fail(str(err))
     states = result.summary["tracking_states"]
@@ -378,9 +394,26 @@ def run_command(
         f"{result.summary['estimates']} poses, tracking {states}, "
         f"{result.summary['real_time_factor'] or 0:.1f}x real time"
     )
+    fused = result.summary.get("fused")
+    if fused and fused.get("time_offset_applied_s") is not None:
+        console.print(f"camera-IMU time offset {1e3 * fused['time_offset_applied_s']:.1f} ms")
     if result.evaluation is not None:
         print_evaluation(result.evaluation, console)
     console.print(f"outputs in {out}/")
+
+
+config_app = typer.Typer(help="The fused pipeline's settings.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("dump")
+def config_dump_command(
+    config: Path | None = typer.Argument(None, help="A YAML overlay to apply first."),
+) -> None:
+    """Print the fused mode's settings as YAML (the defaults, or with an overlay)."""
+    from iloco.config import dump_config, load_config
+
+    typer.echo(dump_config(load_config(config)), nl=False)
 
 
 phone_app = typer.Typer(

@@ -3,6 +3,9 @@
 Writes ``trajectory.tum`` (camera poses), ``trajectory.kitti``, and, when the source has a
 reference, ``reference.tum``, ``metrics.json`` (the JSON of ``iloco eval``) and ``eval.png``;
 ``run.json`` says what ran, on what, how long it took, and what the front end reported.
+The ``fused`` mode (:class:`iloco.slam.Slam`: visual front end + IMU in GTSAM) writes its
+final (pose-graph) trajectory as ``trajectory.tum`` and also ``trajectory_online.tum`` (what
+it emitted causally), ``timings.json`` (per frame and per stage) and ``config.yaml``.
 """
 
 from __future__ import annotations
@@ -28,13 +31,18 @@ FRONT_ENDS: dict[str, tuple[str, str]] = {
     "imu": ("iloco.odometry.imu", "ImuOdometry"),
     "vo": ("iloco.odometry.rgbd", "RgbdOdometry"),
     "icp": ("iloco.odometry.icp", "DepthIcpOdometry"),
+    "fused": ("iloco.slam", "Slam"),
 }
 
 
-def make_front_end(mode: str) -> Odometry:
+def make_front_end(mode: str, metadata: dict | None = None, config=None) -> Odometry:
     if mode not in FRONT_ENDS:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(FRONT_ENDS)}")
     module, cls = FRONT_ENDS[mode]
+    if mode == "fused":
+        from iloco.slam import Slam
+
+        return Slam(config, metadata=metadata)
     try:
         return getattr(importlib.import_module(module), cls)()
     except ModuleNotFoundError as err:
@@ -64,14 +72,16 @@ def run_source(
     front_end: Odometry | None = None,
     progress: Callable[[float], None] | None = None,
     reference: Trajectory | None = None,
+    config=None,
 ) -> RunResult:
     """Run ``mode``'s front end over every event of ``source``; write the outputs.
 
-    ``reference`` overrides the source's own (e.g. a live recording of a simulated session).
+    ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
+    ``config``: the fused mode's :class:`iloco.config.SlamConfig`.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    odometry = front_end or make_front_end(mode)
+    odometry = front_end or make_front_end(mode, source.metadata, config)
     states: Counter[str] = Counter()
     counts: Counter[str] = Counter()
     per_event: list[float] = []
@@ -95,6 +105,7 @@ def run_source(
         raise ValueError(f"the {mode} front end produced no pose from {source.name}")
     write_tum(out / "trajectory.tum", trajectory, header=f"iloco run --mode {mode}: camera poses")
     write_kitti(out / "trajectory.kitti", trajectory)
+    extra = _write_fused_outputs(odometry, out)
     duration = float(trajectory.timestamps[-1] - trajectory.timestamps[0])
     summary = {
         "mode": mode,
@@ -111,6 +122,7 @@ def run_source(
             "p90": float(np.percentile(per_event, 90) * 1e3) if per_event else None,
         },
     }
+    summary.update(extra)
     evaluation = None
     if reference is None:
         reference = source.reference()
@@ -132,3 +144,21 @@ def run_source(
             )
     (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return RunResult(out, trajectory, evaluation, summary)
+
+
+def _write_fused_outputs(odometry: Odometry, out: Path) -> dict:
+    """The fused mode's own files; what it reports goes into run.json."""
+    if not hasattr(odometry, "online_trajectory"):
+        return {}
+    from iloco.config import write_config
+
+    online = odometry.online_trajectory()
+    if len(online):
+        write_tum(
+            out / "trajectory_online.tum",
+            online,
+            header="iloco run --mode fused: online (causal) camera poses",
+        )
+    (out / "timings.json").write_text(json.dumps(odometry.timings(), indent=1) + "\n")
+    write_config(odometry.config, out / "config.yaml")
+    return {"fused": odometry.summary(), "world_frame": odometry.world_frame}

@@ -1,0 +1,120 @@
+"""Visual-inertial fusion (``iloco run --mode fused``) against vision alone.
+
+1. The simulator's room-loop with the iLoco app's stamps (video late by ~30 ms, userAcceleration
+   without gravity): the Slam object's final (pose-graph) and online trajectories against the
+   same run's VO front end alone, and the estimated camera-IMU time offset against the truth.
+2. ``iphone-stray-16s`` (real LiDAR depth and iPhone IMU, moving start, no colour): fused
+   (ICP + IMU) against ICP alone, both against ARKit. Skipped when the shared data is absent.
+
+Prints a table and writes ``bench/results/fused.json``.
+
+    python bench/bench_fused.py                  # 60 s of simulation
+    python bench/bench_fused.py --duration 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from iloco.eval import evaluate
+from iloco.slam import Slam
+from iloco.sources.registry import open_source
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _ate(ref, traj) -> float:
+    return float(evaluate(ref, traj).as_dict()["ate"]["rmse"])
+
+
+def run(source) -> tuple[Slam, float]:
+    slam = Slam(metadata=source.metadata)
+    start = time.perf_counter()
+    for event in source.events():
+        slam.process(event)
+    slam.finish()
+    return slam, time.perf_counter() - start
+
+
+def simulated(duration: float) -> dict:
+    src = open_source("sim:room-loop", duration=duration, timing="app")
+    slam, wall = run(src)
+    ref = src.reference()
+    vo = slam._front.trajectory()
+    truth = src.metadata["camera_imu_offset_s"]
+    out = {
+        "session": f"sim:room-loop {duration:g} s, app stamps",
+        "ate_front_end_m": _ate(ref, vo),
+        "ate_fused_final_m": _ate(ref, slam.final_trajectory()),
+        "ate_fused_online_m": _ate(ref, slam.online_trajectory()),
+        "time_offset_true_s": truth,
+        "time_offset_applied_s": slam.offset_s,
+        "time_offset_refined_s": slam.time_offset_refined.offset_s,
+        "wall_s": wall,
+        "summary": slam.summary(),
+        "stages_ms": slam.timings()["stages_ms"],
+    }
+    out["ratio_final_to_front_end"] = out["ate_fused_final_m"] / out["ate_front_end_m"]
+    return out
+
+
+def stray() -> dict | None:
+    folder = SHARED / "iphone-stray-16s"
+    if not folder.exists():
+        return None
+    src = open_source(folder)
+    slam, wall = run(src)
+    ref = src.reference()
+    icp = slam._front.trajectory()
+    out = {
+        "session": "iphone-stray-16s (ICP + IMU), vs ARKit",
+        "ate_front_end_m": _ate(ref, icp),
+        "ate_fused_final_m": _ate(ref, slam.final_trajectory()),
+        "ate_fused_online_m": _ate(ref, slam.online_trajectory()),
+        "time_offset_applied_s": slam.offset_s,
+        "time_offset_refined_s": slam.time_offset_refined.offset_s,
+        "wall_s": wall,
+        "summary": slam.summary(),
+        "stages_ms": slam.timings()["stages_ms"],
+    }
+    out["ratio_final_to_front_end"] = out["ate_fused_final_m"] / out["ate_front_end_m"]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = parser.parse_args()
+    results = [simulated(args.duration)]
+    real = stray()
+    if real is not None:
+        results.append(real)
+    table = Table(title="fused vs front end alone (ATE RMSE, SE(3)-aligned)")
+    for col in ("session", "front end", "fused final", "fused online", "ratio", "offset"):
+        table.add_column(col)
+    for r in results:
+        offset = f"{1e3 * r['time_offset_applied_s']:.1f} ms"
+        if "time_offset_true_s" in r:
+            offset += f" (true {1e3 * r['time_offset_true_s']:.1f})"
+        table.add_row(
+            r["session"],
+            f"{100 * r['ate_front_end_m']:.2f} cm",
+            f"{100 * r['ate_fused_final_m']:.2f} cm",
+            f"{100 * r['ate_fused_online_m']:.2f} cm",
+            f"{r['ratio_final_to_front_end']:.2f}x",
+            offset,
+        )
+    Console().print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "fused.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
+
+
+if __name__ == "__main__":
+    main()

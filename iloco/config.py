@@ -1,0 +1,112 @@
+"""The fusion pipeline's settings as typed models, with a YAML overlay.
+
+Defaults live here, in one place; a YAML file overrides any subset of them
+(``load_config("my.yaml")``), unknown keys are errors (a typo must not pass silently), and
+every run writes the full configuration it ran with (``config.yaml``) beside its outputs, so
+that a result can always be reproduced. ``iloco config dump`` prints the defaults.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class TimeOffsetConfig(_Model):
+    """Camera-IMU time offset (frame stamp minus capture time on the IMU clock)."""
+
+    #: "auto": estimate it from the first ``window_s`` seconds; a number: use it as given.
+    mode: Literal["auto", "fixed"] = "auto"
+    fixed_s: float = 0.0
+    #: Seconds of motion used: the pipeline runs vision only (and buffers the IMU) until then.
+    window_s: float = Field(6.0, gt=0)
+    #: ... and until the visual rotation rate's std reaches this (rad/s): a still or
+    #: slowly turning phone gives no peak to find.
+    min_rate_std: float = Field(0.2, ge=0)
+    #: Give up waiting for motion after this long (s) and use ``fixed_s``.
+    max_wait_s: float = Field(20.0, gt=0)
+    search_min_s: float = -0.1
+    search_max_s: float = 0.3
+    step_s: float = Field(1e-3, gt=0)
+
+
+class InitConfig(_Model):
+    """How the IMU joins the visual front end."""
+
+    #: Seconds at the start over which gravity (and, when still, the gyro bias) is found.
+    gravity_window_s: float = Field(1.0, gt=0)
+    #: Seconds of visual motion the initial velocity is fitted on.
+    velocity_window_s: float = Field(0.5, gt=0)
+    #: The start is still when the gyro's std is below this (rad/s).
+    still_gyro_std: float = 0.02
+
+
+class SmootherConfig(_Model):
+    lag_s: float = Field(3.0, gt=0)
+    kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    #: "auto": from the source (simulator, EuRoC, iPhone); or one of the named IMUs.
+    imu: Literal["auto", "sim", "euroc", "iphone"] = "auto"
+    #: Every front-end keyframe is a smoother keyframe, and so is every Nth frame.
+    keyframe_every: int = Field(3, ge=1)
+    #: Floors on the front end's relative-pose sigmas (rad, m): its covariances come from
+    #: one frame's residuals and do not know the keyframe map's own error.
+    min_sigma_rotation: float = 0.002
+    min_sigma_translation: float = 0.003
+    #: Scale on the front end's covariance.
+    covariance_scale: float = Field(1.0, gt=0)
+
+
+class PoseGraphConfig(_Model):
+    #: Odometry from the smoother enters the graph this many keyframes late (better smoothed).
+    delay_keyframes: int = Field(5, ge=0)
+    optimise_every: int = Field(10, ge=1)
+
+
+class SlamConfig(_Model):
+    """Everything :class:`iloco.slam.Slam` needs to know."""
+
+    #: "auto": RGB-D VO when frames have colour, depth ICP when they do not.
+    front_end: Literal["auto", "vo", "icp"] = "auto"
+    time_offset: TimeOffsetConfig = TimeOffsetConfig()
+    init: InitConfig = InitConfig()
+    smoother: SmootherConfig = SmootherConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
+
+
+def _merge(base: dict, overlay: dict) -> dict:
+    out = dict(base)
+    for key, value in overlay.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> SlamConfig:
+    """The defaults, overlaid by a YAML file and then by ``overrides`` (nested dicts)."""
+    data = SlamConfig().model_dump()
+    if path is not None:
+        loaded = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{path}: a config file must hold a mapping")
+        data = _merge(data, loaded)
+    if overrides:
+        data = _merge(data, overrides)
+    return SlamConfig.model_validate(data)
+
+
+def dump_config(config: SlamConfig) -> str:
+    """The whole configuration as YAML (what ``config.yaml`` holds)."""
+    return yaml.safe_dump(config.model_dump(), sort_keys=False)
+
+
+def write_config(config: SlamConfig, path: str | Path) -> None:
+    Path(path).write_text(dump_config(config))

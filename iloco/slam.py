@@ -1,0 +1,599 @@
+"""The online Slam object: a visual front end and the IMU fused in GTSAM, one event at a time.
+
+**Flow.** Every frame goes to the visual front end (RGB-D VO; depth ICP for depth-only
+sources) at once. The IMU is buffered. For the first ``time_offset.window_s`` seconds the
+pipeline is *warming up*: it emits the front end's poses while it gathers what fusion needs,
+then
+
+1. estimates the camera-IMU **time offset** (:mod:`iloco.time_offset`) and from then on moves
+   every frame to its capture time on the IMU clock (``t = stamp - offset``);
+2. **initialises** the smoother at the first tracked frame: attitude from the front end's
+   rotations and the accelerometer (gravity in the front end's world is
+   ``mean(a_vis) - mean(R f)`` over the first second: still or moving, the same formula),
+   velocity from a line fitted to the front end's first 0.5 s of positions, the gyro bias
+   from the first second when the phone is still. Gravity-removed input (the iLoco app's
+   ``userAcceleration``) has no gravity to find: the smoother runs with gravity 0 and the
+   world is the first camera's frame (outputs say so in ``world_frame``);
+3. replays the buffered frames and IMU through the smoother and goes on live.
+
+**Fusion.** Smoother keyframes are the front end's keyframes plus every
+``smoother.keyframe_every``-th frame. A keyframe gets the front end's own measurement
+``T_ref_from_cam`` (with its covariance, floored) when its reference is a smoother keyframe
+still in the window, else the composition of the front end's poses since the previous
+keyframe. The smoother's relative estimates between consecutive keyframes become the global
+:class:`~iloco.backend.pose_graph.PoseGraph`'s odometry (``pose_graph.delay_keyframes`` late,
+when they are well smoothed); :meth:`Slam.add_loop` is where loop closures come in.
+
+**Outputs** (camera poses, capture times on the IMU clock): :meth:`Slam.online_trajectory`,
+what was emitted (the warm-up's front-end poses re-expressed once in the fused world and
+re-stamped with the estimated offset: one rigid transform and one time shift, their motion is
+what was emitted); :meth:`Slam.final_trajectory`: every fused frame, moved with its keyframe
+by the pose graph's correction.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from iloco.backend.imu_params import EUROC_ADIS16448, IPHONE, SIM_PHONE, ImuParams
+from iloco.backend.pose_graph import PoseGraph
+from iloco.backend.smoother import VisualInertialSmoother
+from iloco.config import SlamConfig
+from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose, project_to_so3
+from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.time_offset import TimeOffsetEstimate, estimate_time_offset, visual_rates
+from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
+
+FloatArray = NDArray[np.float64]
+TRACKED = (TrackingState.OK, TrackingState.RECOVERED, TrackingState.INITIALISING)
+
+
+def imu_params_for(name: str, metadata: dict) -> ImuParams:
+    """The IMU noise figures: named, or ("auto") from the source."""
+    if name == "auto":
+        source = str(metadata.get("source", "")).lower()
+        name = "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
+    return {"sim": SIM_PHONE, "euroc": EUROC_ADIS16448, "iphone": IPHONE}[name]
+
+
+def dev_from_cam(metadata: dict) -> FloatArray:
+    """``T_dev_from_cam``: the source's stated extrinsics (EuRoC) or the iPhone rotation."""
+    T = metadata.get("T_body_from_camera")
+    if T is not None:
+        return np.asarray(T, dtype=float).reshape(4, 4)
+    return make_pose(R_CAM_FROM_DEV.T)
+
+
+@dataclass
+class _FrameRecord:
+    stamp: float
+    estimate: PoseEstimate
+
+
+@dataclass
+class _Keyframe:
+    index: int
+    t: float
+    stamp: float
+    T_fe_world_cam: FloatArray  # the front end's pose of this frame
+    cov: FloatArray | None
+    T_world_dev_online: FloatArray  # the smoother's estimate when it was added
+
+
+@dataclass
+class _Fused:
+    t: float
+    keyframe: int  # the latest smoother keyframe at or before this frame
+    T_world_cam: FloatArray
+
+
+@dataclass
+class _Stats:
+    frames: int = 0
+    imu: int = 0
+    keyframes: int = 0
+    relative_direct: int = 0
+    relative_composed: int = 0
+    imu_only: int = 0
+    per_frame: list = field(default_factory=list)
+
+
+def _fit_velocity(t: FloatArray, p: FloatArray) -> FloatArray:
+    """Slope of a least-squares line through positions ``p`` (N, 3) at times ``t``."""
+    if len(t) < 2 or np.ptp(t) <= 0:
+        return np.zeros(3)
+    A = np.stack([np.ones_like(t), t - t[0]], axis=1)
+    coef, *_ = np.linalg.lstsq(A, p, rcond=None)
+    return coef[1]
+
+
+def _slerp_rotations(t_knots: FloatArray, R: FloatArray, t_query: FloatArray) -> FloatArray:
+    from scipy.spatial.transform import Rotation, Slerp
+
+    q = np.clip(t_query, t_knots[0], t_knots[-1])
+    return Slerp(t_knots, Rotation.from_matrix(R))(q).as_matrix()
+
+
+class Slam:
+    """Visual-inertial SLAM over events (``mode = "fused"``); implements :class:`Odometry`.
+
+    ``metadata``: the source's (extrinsics, which IMU, the world it states); ``front_end``:
+    a ready-made front end instead of the configured one.
+    """
+
+    mode = "fused"
+
+    def __init__(
+        self,
+        config: SlamConfig | None = None,
+        metadata: dict | None = None,
+        front_end: Odometry | None = None,
+    ) -> None:
+        self.config = config or SlamConfig()
+        self.metadata = dict(metadata or {})
+        self._front = front_end
+        self.T_dev_from_cam = dev_from_cam(self.metadata)
+        self._T_cam_from_dev = invert_pose(self.T_dev_from_cam)
+        self.imu_params = imu_params_for(self.config.smoother.imu, self.metadata)
+        self.gravity_removed: bool | None = None
+        self.time_offset: TimeOffsetEstimate | None = None
+        self.offset_s: float | None = None  # the offset applied (estimated or fixed)
+        self.init_info: dict = {}
+        self.smoother: VisualInertialSmoother | None = None
+        self.graph = PoseGraph()
+        self._frames: list[_FrameRecord] = []
+        self._imu_log: list[ImuSample] = []
+        self._imu_queue: deque[ImuSample] = deque()
+        self._keyframes: list[_Keyframe] = []
+        self._kf_by_stamp: dict[float, int] = {}
+        self._fused: list[_Fused] = []
+        self._since_keyframe = 0
+        self._odometry_done = 0  # pose-graph odometry added up to this keyframe
+        self._online: list[tuple[float, FloatArray, str]] = []  # t, T_world_cam, phase
+        self._T_world_from_fe = np.eye(4)
+        self._finished = False
+        self._last_offset_try = -np.inf
+        #: The offset estimated again over the whole session at the end (reported only).
+        self.time_offset_refined: TimeOffsetEstimate | None = None
+        self.stats = _Stats()
+
+    # --- the Odometry protocol ---------------------------------------------------------
+    @property
+    def fusing(self) -> bool:
+        return self.smoother is not None
+
+    def process(self, event: Event) -> PoseEstimate | None:
+        """Consume one event; a frame gives an estimate (IMU samples give None)."""
+        if isinstance(event, ImuSample):
+            self.stats.imu += 1
+            if self.gravity_removed is None:
+                self.gravity_removed = bool(event.gravity_removed)
+            if self._imu_log and event.t <= self._imu_log[-1].t:
+                return None  # repeated or out of order: the smoother would drop it too
+            self._imu_log.append(event)
+            if self.fusing:
+                self._imu_queue.append(event)
+            return None
+        if not isinstance(event, RgbdFrame):
+            return None
+        self.stats.frames += 1
+        clock = {"t": event.t}
+        start = time.perf_counter()
+        front = self._front_end(event)
+        est = front.process(event)
+        clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
+        out = None
+        if est is not None:
+            self._frames.append(_FrameRecord(event.t, est))
+            if not self.fusing and self._ready_to_fuse(event.t):
+                t0 = time.perf_counter()
+                self._start_fusion()
+                clock["start_fusion_ms"] = 1e3 * (time.perf_counter() - t0)
+            if self.fusing:
+                out = self._fuse_frame(self._frames[-1], clock)
+            else:
+                t = event.t - self.config.time_offset.fixed_s
+                T = est.T_world_from_cam
+                self._online.append((t, T, "warmup"))
+                info = {"phase": "warmup", "front_end_state": est.state.value}
+                out = PoseEstimate(t, T, est.state, keyframe=est.keyframe, info=info)
+        clock["total_ms"] = 1e3 * (time.perf_counter() - start)
+        self.stats.per_frame.append(clock)
+        return out
+
+    def trajectory(self) -> Trajectory:
+        """The final (pose-graph) camera trajectory."""
+        return self.final_trajectory()
+
+    # --- loop closure's place ----------------------------------------------------------
+    def add_loop(
+        self, i: int, j: int, T_i_from_j: FloatArray, covariance: FloatArray, **kwargs
+    ) -> None:
+        """A loop closure between keyframes ``i`` and ``j`` (device frames, ``(omega, v)``
+        covariance); it goes to the global pose graph, never to the smoother."""
+        self.graph.add_loop(i, j, T_i_from_j, covariance, **kwargs)
+        self.graph.optimise()
+
+    def keyframe_times(self) -> list[float]:
+        return [k.t for k in self._keyframes]
+
+    # --- outputs -----------------------------------------------------------------------
+    @property
+    def world_frame(self) -> str:
+        if self.gravity_removed or not self.fusing:
+            return "first camera (OpenCV axes): gravity-removed IMU, gravity not observable"
+        return "gravity-aligned z-up, origin at the first camera, its optical axis along +x"
+
+    def _meta(self, kind: str) -> dict:
+        return {
+            "mode": self.mode,
+            "kind": kind,
+            "body": "camera (OpenCV axes)",
+            "clock": "capture time on the IMU clock",
+            "world_frame": self.world_frame,
+            "gravity_removed": bool(self.gravity_removed),
+            "time_offset_s": self.offset_s,
+        }
+
+    def online_trajectory(self) -> Trajectory:
+        """What was emitted, causally (see the module docstring for the warm-up)."""
+        if not self._online:
+            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)), self._meta("online"))
+        shift = 0.0 if self.offset_s is None else self.offset_s - self.config.time_offset.fixed_s
+        times, poses = [], []
+        for t, T, phase in self._online:
+            if phase == "warmup":
+                times.append(t - shift)
+                poses.append(self._T_world_from_fe @ T)
+            else:
+                times.append(t)
+                poses.append(T)
+        order = np.argsort(times, kind="stable")
+        return Trajectory(np.array(times)[order], np.array(poses)[order], self._meta("online"))
+
+    def finish(self) -> None:
+        """End of the stream: start fusion if it never did, flush the pose graph."""
+        if self._finished:
+            return
+        if not self.fusing and self._frames and self._imu_log:
+            self._start_fusion()
+        if self._frames and self._imu_log and self.config.time_offset.mode == "auto":
+            self.time_offset_refined = self._estimate_offset(keep=False)
+        if self.fusing:
+            self._flush_graph(final=True)
+            self.graph.optimise()
+        self._finished = True
+
+    def final_trajectory(self) -> Trajectory:
+        """Every fused frame, moved with its keyframe by the pose graph's correction."""
+        self.finish()
+        if not self._fused:
+            return self.online_trajectory()
+        corrections = {}
+        for kf in self._keyframes:
+            corrections[kf.index] = self.graph.pose(kf.index) @ invert_pose(kf.T_world_dev_online)
+        times = np.array([f.t for f in self._fused])
+        poses = np.array([corrections[f.keyframe] @ f.T_world_cam for f in self._fused])
+        order = np.argsort(times, kind="stable")
+        return Trajectory(times[order], poses[order], self._meta("final (pose graph)"))
+
+    def summary(self) -> dict:
+        return {
+            "time_offset": None if self.time_offset is None else self.time_offset.as_dict(),
+            "time_offset_applied_s": self.offset_s,
+            "time_offset_refined": None
+            if self.time_offset_refined is None
+            else self.time_offset_refined.as_dict(),
+            "init": self.init_info,
+            "imu_params": self.imu_params.name,
+            "world_frame": self.world_frame,
+            "frames": self.stats.frames,
+            "imu_samples": self.stats.imu,
+            "keyframes": self.stats.keyframes,
+            "relative_factors": {
+                "direct": self.stats.relative_direct,
+                "composed": self.stats.relative_composed,
+                "imu_only": self.stats.imu_only,
+            },
+            "pose_graph_loops": self.graph.num_loops,
+        }
+
+    def timings(self) -> dict:
+        """Per-stage statistics (ms) and the per-frame record."""
+        stages: dict[str, list[float]] = {}
+        for rec in self.stats.per_frame:
+            for k, v in rec.items():
+                if k.endswith("_ms"):
+                    stages.setdefault(k, []).append(v)
+        table = {
+            k: {
+                "count": len(v),
+                "mean": float(np.mean(v)),
+                "median": float(np.median(v)),
+                "p90": float(np.percentile(v, 90)),
+                "max": float(np.max(v)),
+            }
+            for k, v in stages.items()
+        }
+        return {"stages_ms": table, "per_frame": self.stats.per_frame}
+
+    # --- internals: warm-up ------------------------------------------------------------
+    def _front_end(self, frame: RgbdFrame) -> Odometry:
+        if self._front is None:
+            kind = self.config.front_end
+            if kind == "auto":
+                kind = "vo" if frame.colour is not None else "icp"
+            if kind == "vo":
+                from iloco.odometry.rgbd import RgbdOdometry
+
+                self._front = RgbdOdometry()
+            else:
+                from iloco.odometry.icp import DepthIcpOdometry
+
+                self._front = DepthIcpOdometry()
+        return self._front
+
+    def _ready_to_fuse(self, stamp: float) -> bool:
+        if not self._imu_log or len(self._frames) < 2:
+            return False
+        cfg = self.config.time_offset
+        elapsed = stamp - self._frames[0].stamp
+        if cfg.mode == "fixed":
+            return elapsed >= self.config.init.gravity_window_s
+        if elapsed >= cfg.max_wait_s:
+            return True
+        if elapsed < cfg.window_s or stamp - self._last_offset_try < 0.25:
+            return False
+        self._last_offset_try = stamp
+        stamps = np.array([r.stamp for r in self._frames])
+        R = np.array([r.estimate.T_world_from_cam[:3, :3] for r in self._frames])
+        valid = np.array([r.estimate.state in TRACKED for r in self._frames])
+        if np.std(visual_rates(stamps, R, valid)[2]) < cfg.min_rate_std:
+            return False  # not enough rotation yet
+        return self._estimate_offset().ok
+
+    def _estimate_offset(self, keep: bool = True) -> TimeOffsetEstimate:
+        cfg = self.config.time_offset
+        stamps = np.array([r.stamp for r in self._frames])
+        R = np.array([r.estimate.T_world_from_cam[:3, :3] for r in self._frames])
+        valid = np.array([r.estimate.state in TRACKED for r in self._frames])
+        imu_t = np.array([s.t for s in self._imu_log])
+        gyro = np.array([s.gyro for s in self._imu_log])
+        bias = np.zeros(3)
+        still = self._still_window()
+        if still is not None:
+            bias = still
+        est = estimate_time_offset(
+            stamps,
+            R,
+            imu_t,
+            gyro,
+            valid,
+            search=(cfg.search_min_s, cfg.search_max_s),
+            step=cfg.step_s,
+            gyro_bias=bias,
+        )
+        if keep:
+            self.time_offset = est
+        return est
+
+    def _still_window(self) -> FloatArray | None:
+        """The mean gyro over the first ``gravity_window_s`` if the phone was still then."""
+        t0 = self._imu_log[0].t
+        gyro = np.array(
+            [s.gyro for s in self._imu_log if s.t <= t0 + self.config.init.gravity_window_s]
+        )
+        if len(gyro) < 10 or np.any(gyro.std(axis=0) >= self.config.init.still_gyro_std):
+            return None
+        return gyro.mean(axis=0)
+
+    def _start_fusion(self) -> None:
+        cfg = self.config
+        if cfg.time_offset.mode == "auto":
+            est = self.time_offset or self._estimate_offset()
+            self.offset_s = est.offset_s if est.ok else cfg.time_offset.fixed_s
+        else:
+            self.offset_s = cfg.time_offset.fixed_s
+        d = self.offset_s
+        imu_t = np.array([s.t for s in self._imu_log])
+        # The first tracked frame with IMU before it starts fusion.
+        start = None
+        for k, rec in enumerate(self._frames):
+            if rec.estimate.state in TRACKED and rec.stamp - d >= imu_t[0]:
+                start = k
+                break
+        if start is None:
+            return
+        frames = self._frames[start:]
+        t_c = np.array([r.stamp - d for r in frames])
+        T_fe = np.array([r.estimate.T_world_from_cam for r in frames])
+        ok = np.array([r.estimate.state in TRACKED for r in frames])
+        t0 = t_c[0]
+        R_fe_dev = T_fe[:, :3, :3] @ self._T_cam_from_dev[:3, :3]
+
+        gyro_bias = self._still_window()
+        info: dict = {"start": "still" if gyro_bias is not None else "moving", "t0": float(t0)}
+        # Velocity in the front end's world: a line through its first positions.
+        win_v = ok & (t_c <= t0 + cfg.init.velocity_window_s)
+        v_fe = _fit_velocity(t_c[win_v], T_fe[win_v, :3, 3])
+        if self.gravity_removed:
+            R_world_from_fe = np.eye(3)
+        else:
+            # Gravity in the front end's world: mean(a) - mean(R f) over the window.
+            win = ok & (t_c <= t0 + cfg.init.gravity_window_s)
+            tw, Tw = t_c[win], T_fe[win]
+            in_win = (imu_t >= tw[0]) & (imu_t <= tw[-1])
+            f = np.array([s.accel for s in self._imu_log])[in_win]
+            R_s = _slerp_rotations(tw, R_fe_dev[win], imu_t[in_win])
+            mean_Rf = np.einsum("nij,nj->i", R_s, f) / max(len(f), 1)
+            h = min(0.2, 0.3 * np.ptp(tw))
+            v_a = _fit_velocity(tw[tw <= tw[0] + h], Tw[tw <= tw[0] + h, :3, 3])
+            v_b = _fit_velocity(tw[tw >= tw[-1] - h], Tw[tw >= tw[-1] - h, :3, 3])
+            span = max(np.ptp(tw) - h, 1e-3)
+            mean_a = (v_b - v_a) / span
+            g_fe = mean_a - mean_Rf
+            up = -g_fe / np.linalg.norm(g_fe)
+            fwd = T_fe[0, :3, :3] @ np.array([0.0, 0.0, 1.0])  # first camera's optical axis
+            fwd = fwd - (fwd @ up) * up
+            if np.linalg.norm(fwd) < 0.1:
+                fwd = T_fe[0, :3, :3] @ np.array([1.0, 0.0, 0.0])
+                fwd = fwd - (fwd @ up) * up
+            fwd /= np.linalg.norm(fwd)
+            R_world_from_fe = project_to_so3(np.stack([fwd, np.cross(up, fwd), up]))
+            info["gravity_norm"] = float(np.linalg.norm(g_fe))
+        T_world_from_fe = make_pose(R_world_from_fe)
+        # Origin at the first fused camera.
+        T_world_from_fe[:3, 3] = -R_world_from_fe @ T_fe[0, :3, 3]
+        self._T_world_from_fe = T_world_from_fe
+        T_world_dev0 = T_world_from_fe @ T_fe[0] @ self.T_dev_from_cam
+        v0 = R_world_from_fe @ v_fe
+        info["v0"] = v0.tolist()
+        info["gyro_bias"] = (np.zeros(3) if gyro_bias is None else gyro_bias).tolist()
+        self.init_info = info
+        kernel = None if cfg.smoother.kernel == "none" else cfg.smoother.kernel
+        self.smoother = VisualInertialSmoother(
+            self.imu_params,
+            gravity_removed=bool(self.gravity_removed),
+            T_dev_from_cam=self.T_dev_from_cam,
+            lag=cfg.smoother.lag_s,
+            kernel=kernel,
+        )
+        state = self.smoother.initialise(
+            t0,
+            T_world_dev0,
+            v_world=v0,
+            bias_gyro=np.zeros(3) if gyro_bias is None else gyro_bias,
+            sigma_velocity=0.05 if gyro_bias is not None else 0.2,
+        )
+        first = frames[0]
+        self._add_keyframe_record(0, t0, first, state.T_world_from_dev)
+        self.graph.add_keyframe(0, t0, state.T_world_from_dev)
+        self._fused.append(_Fused(t0, 0, state.T_world_from_dev @ self.T_dev_from_cam))
+        # The IMU from the last sample at or before t0 on.
+        k0 = max(int(np.searchsorted(imu_t, t0, side="right")) - 1, 0)
+        self._imu_queue.extend(self._imu_log[k0:])
+        for rec in frames[1:]:
+            self._fuse_frame(rec, {}, replay=True)
+
+    # --- internals: fusion -------------------------------------------------------------
+    def _add_keyframe_record(self, index, t, rec: _FrameRecord, T_world_dev) -> None:
+        self._keyframes.append(
+            _Keyframe(
+                index,
+                t,
+                rec.stamp,
+                rec.estimate.T_world_from_cam,
+                rec.estimate.covariance,
+                T_world_dev,
+            )
+        )
+        self._kf_by_stamp[rec.stamp] = index
+        self._since_keyframe = 0
+        self.stats.keyframes += 1
+
+    def _floored(self, cov: FloatArray | None) -> FloatArray | None:
+        if cov is None:
+            return None
+        s = self.config.smoother
+        floor = np.diag([s.min_sigma_rotation**2] * 3 + [s.min_sigma_translation**2] * 3)
+        return s.covariance_scale * np.asarray(cov, float) + floor
+
+    def _fuse_frame(self, rec: _FrameRecord, clock: dict, replay: bool = False) -> PoseEstimate:
+        assert self.smoother is not None and self.offset_s is not None
+        sm = self.smoother
+        est = rec.estimate
+        t = rec.stamp - self.offset_s
+        t_start = time.perf_counter()
+        while self._imu_queue and self._imu_queue[0].t <= t:
+            sm.add_imu(self._imu_queue.popleft())
+        last = self._keyframes[-1]
+        self._since_keyframe += 1
+        tracked = est.state in (TrackingState.OK, TrackingState.RECOVERED)
+        want_kf = est.keyframe or self._since_keyframe >= self.config.smoother.keyframe_every
+        is_kf = want_kf and t > last.t + 1e-3
+        state_value = "fused"
+        state = None
+        if is_kf:
+            relative, ref_t = None, None
+            ref_idx = None if est.ref_t is None else self._kf_by_stamp.get(est.ref_t)
+            lag = self.config.smoother.lag_s
+            if tracked and est.T_ref_from_cam is not None and est.covariance is not None:
+                if (
+                    ref_idx is not None
+                    and ref_idx in sm.window()
+                    and t - self._keyframes_by_index(ref_idx).t < lag - 0.2
+                ):
+                    relative = (est.T_ref_from_cam, self._floored(est.covariance))
+                    ref_t = self._keyframes_by_index(ref_idx).t
+                    self.stats.relative_direct += 1
+                else:
+                    T_rel = invert_pose(last.T_fe_world_cam) @ est.T_world_from_cam
+                    cov = self._floored(est.covariance)
+                    if last.cov is not None:
+                        cov = cov + self._floored(last.cov)
+                    relative = (T_rel, cov)
+                    self.stats.relative_composed += 1
+            else:
+                self.stats.imu_only += 1
+            try:
+                state = sm.add_keyframe(t, relative, ref_t)
+            except ValueError:  # no IMU up to this frame (the stream stopped): not a keyframe
+                state = None
+                is_kf = False
+        if is_kf and state is not None:
+            index = state.index
+            self._add_keyframe_record(index, t, rec, state.T_world_from_dev)
+            clock["smoother_ms"] = 1e3 * (time.perf_counter() - t_start)
+            t_graph = time.perf_counter()
+            self.graph.add_keyframe(index, t, state.T_world_from_dev)
+            self._flush_graph()
+            clock["pose_graph_ms"] = 1e3 * (time.perf_counter() - t_graph)
+            T_world_cam = state.T_world_from_dev @ self.T_dev_from_cam
+        else:
+            kf_state = sm.state()
+            if tracked:
+                T_kf_cam = invert_pose(last.T_fe_world_cam) @ est.T_world_from_cam
+                T_world_cam = kf_state.T_world_from_dev @ self.T_dev_from_cam @ T_kf_cam
+            else:
+                T_wd, _ = sm.predict(t)
+                T_world_cam = T_wd @ self.T_dev_from_cam
+                state_value = "imu prediction"
+            clock["smoother_ms"] = 1e3 * (time.perf_counter() - t_start)
+        kf_index = self._keyframes[-1].index
+        self._fused.append(_Fused(t, kf_index, T_world_cam))
+        info = {"phase": "fused", "pose_from": state_value, "front_end_state": est.state.value}
+        out = PoseEstimate(t, T_world_cam, est.state, keyframe=is_kf, info=info)
+        if not replay:
+            self._online.append((t, T_world_cam, "fused"))
+        return out
+
+    def _keyframes_by_index(self, index: int) -> _Keyframe:
+        # Keyframe indices are consecutive from 0.
+        return self._keyframes[index]
+
+    def _flush_graph(self, final: bool = False) -> None:
+        """Odometry factors from the smoother for keyframes old enough (or all, at the end)."""
+        assert self.smoother is not None
+        cfg = self.config.pose_graph
+        newest = self._keyframes[-1].index
+        upto = newest if final else newest - cfg.delay_keyframes
+        window = set(self.smoother.window())
+        added = False
+        while self._odometry_done < upto:
+            i, j = self._odometry_done, self._odometry_done + 1
+            if i in window and j in window:
+                T_ij, cov = self.smoother.relative(i, j)
+            else:  # left the window already: the estimates as they were, loosely
+                a, b = self._keyframes[i], self._keyframes[j]
+                T_ij = invert_pose(a.T_world_dev_online) @ b.T_world_dev_online
+                cov = np.diag([1e-4] * 3 + [1e-3] * 3)
+            self.graph.add_odometry(i, j, T_ij, cov)
+            self._odometry_done = j
+            added = True
+        if added and (final or newest % cfg.optimise_every == 0):
+            self.graph.optimise()

@@ -1,0 +1,40 @@
+"""``iloco run --mode fused`` on real data: a Stray Scanner session (LiDAR depth, iPhone IMU)."""
+
+import json
+
+from typer.testing import CliRunner
+
+from iloco.cli import app
+from iloco.run import run_source
+from iloco.sources.registry import open_source
+from iloco.trajectory_io import read_tum
+
+runner = CliRunner()
+
+
+def test_fused_icp_and_imu_on_real_stray_data(shared_data, tmp_path):
+    """A moving start, no colour: ICP + IMU. ICP alone scores 6.35 cm against ARKit; fused
+    measured 5.31 cm (time offset -2.9 ms: Stray stamps at capture)."""
+    src = open_source(shared_data("iphone-stray-16s"))
+    result = run_source(src, "fused", tmp_path)
+    fused = result.summary["fused"]
+    assert fused["init"]["start"] == "moving"
+    assert abs(fused["time_offset_applied_s"]) < 0.01
+    assert "gravity-aligned" in fused["world_frame"]
+    ate = result.evaluation.as_dict()["ate"]["rmse"]
+    assert ate < 0.058  # honest margin over 5.31 cm, below ICP's 6.35
+    for name in ("trajectory.tum", "trajectory_online.tum", "timings.json", "config.yaml"):
+        assert (tmp_path / name).exists(), name
+    online = read_tum(tmp_path / "trajectory_online.tum")
+    assert len(online) >= 0.9 * len(result.trajectory)
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    assert {"front_end_ms", "smoother_ms", "total_ms"} <= set(timings["stages_ms"])
+    assert len(timings["per_frame"]) == result.summary["events"]["frames"]
+
+
+def test_run_defaults_to_fused_and_config_dump():
+    help_text = runner.invoke(app, ["run", "--help"], terminal_width=150).output
+    assert "fused" in help_text
+    result = runner.invoke(app, ["config", "dump"])
+    assert result.exit_code == 0
+    assert "keyframe_every" in result.output and "time_offset" in result.output
