@@ -12,7 +12,10 @@ points should appear.
 Frames without colour, or with too little texture, go to a fallback aligner (depth ICP)
 against the keyframe's depth; when there is none, or it fails too, the frame is reported
 ``LOST`` with the reason, the pose is the prediction, and the next frames try the last
-keyframe again (``RECOVERED`` when they succeed).
+keyframe again (``RECOVERED`` when they succeed). A visual pose that is implausibly fast,
+or that comes from few inliers and strays far from the prediction, goes to the fallback too.
+Depth ICP then holds to the constant-velocity prediction as a soft prior (a plain wall leaves
+directions it cannot see) and keeps its keyframe until the camera has moved on.
 
 World frame: the first keyframe's camera frame (or ``initial_pose`` when given): vision alone
 cannot know gravity.
@@ -93,6 +96,10 @@ class RgbdVoConfig:
     #: Motion faster than this between consecutive estimates is implausible (None: no check).
     max_speed: float | None = 4.0
     max_angular_rate: float | None = 8.0
+    #: A visual pose from fewer inliers than this that strays from the prediction by more
+    #: than ``weak_max_correction`` (m, deg) is doubted: the fallback is tried instead.
+    weak_inliers: int = 150
+    weak_max_correction: tuple[float, float] = (0.05, 5.0)
     #: New keyframe when the inliers fall below this fraction of those of the first frame
     #: tracked against the keyframe (how much of what it could see is still in view) ...
     keyframe_overlap: float = 0.6
@@ -105,6 +112,15 @@ class RgbdVoConfig:
     reinit_after: float = 1.0
     #: The prediction's velocity decays with this time constant (s) while tracking is lost.
     lost_velocity_decay: float = 0.3
+    #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
+    #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
+    fallback_speed_sigma: float = 0.3
+    fallback_rate_sigma: float = 0.5
+    #: While the fallback tracks, the keyframe is kept until the camera moved/turned this far
+    #: from it (a new keyframe per frame would add each frame's error up).
+    fallback_keyframe_translation: float = 0.15
+    fallback_keyframe_rotation_deg: float = 8.0
+    fallback_keyframe_interval: float = 1.0
     #: Scale on the reported covariance (keyframe tracking is not independent per frame).
     covariance_scale: float = 1.0
 
@@ -228,7 +244,16 @@ class IcpAligner:
         self._ref_key: int | None = None
         self._ref_pyramid = None
 
-    def __call__(self, ref: RgbdFrame, cur: RgbdFrame, T_init: FloatArray):
+    def __call__(
+        self,
+        ref: RgbdFrame,
+        cur: RgbdFrame,
+        T_init: FloatArray,
+        prior_information: FloatArray | None = None,
+    ):
+        """Align ``cur`` to ``ref`` from ``T_init``; ``prior_information`` (6x6, right tangent
+        at ``T_init``) makes the prediction a soft prior, so that weakly observed directions
+        lean on the motion model instead of following depth noise."""
         if ref.depth is None or cur.depth is None:
             return None
         icp, cfg = self._icp, self.config
@@ -236,13 +261,14 @@ class IcpAligner:
             self._ref_pyramid = icp.prepare(ref.depth, ref.depth_intrinsics, ref.confidence, cfg)
             self._ref_key = id(ref)
         cur_pyr = icp.prepare(cur.depth, cur.depth_intrinsics, cur.confidence, cfg)
-        result = icp.icp_align_pyramids(self._ref_pyramid, cur_pyr, T_init, cfg)
+        result = icp.icp_align_pyramids(self._ref_pyramid, cur_pyr, T_init, cfg, prior_information)
         if not result.ok:
             return None
         info = {
             "inliers": int(result.inliers),
             "icp_rmse": float(result.rmse),
             "degenerate": bool(result.degenerate),
+            "icp_valid_points": int(result.info.get("valid_points", 0)),
         }
         return np.asarray(result.T_ref_from_cur, float), np.asarray(result.covariance), info
 
@@ -418,18 +444,28 @@ class RgbdOdometry:
             track, why = self._track_visual(prep, kf, T_kf_from_pred, trusted)
             if track is None:
                 reasons.append(why)
+            else:
+                # Wrong matches on weak texture can give a confident but absurd pose: then
+                # the fallback gets its chance before the frame is declared lost.
+                implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
+                if not implausible and track.inliers < cfg.weak_inliers and trusted:
+                    dist, angle = relative_motion(T_kf_from_pred, track.T_kf_from_cur)
+                    max_m, max_deg = cfg.weak_max_correction
+                    if dist > max_m or np.degrees(angle) > max_deg:
+                        implausible = f"weak and far from the prediction ({dist:.2f} m)"
+                if implausible:
+                    reasons.append(f"vision: {implausible}")
+                    track = None
         if track is None and self.has_fallback and prep.frame.depth is not None:
             track, why = self._track_fallback(prep, kf, T_kf_from_pred)
             if track is None:
                 reasons.append(why)
+            else:
+                implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
+                if implausible:
+                    reasons.append(f"fallback: {implausible}")
+                    track = None
         clock = _Clock(self.timings)
-
-        if track is not None:
-            T_new = kf.T_world_from_kf @ track.T_kf_from_cur
-            implausible = self._implausible(T_new, t)
-            if implausible:
-                reasons.append(implausible)
-                track = None
 
         if track is None:
             return self._lost(prep, T_pred, "; ".join(reasons))
@@ -580,7 +616,18 @@ class RgbdOdometry:
     ) -> tuple[_Track | None, str]:
         clock = _Clock(self.timings)
         if self._fallback is not None:
-            result = self._fallback(kf.frame, prep.frame, T_kf_from_pred)
+            cfg = self.config
+            if isinstance(self._fallback, IcpAligner):
+                prior = None
+                if cfg.fallback_speed_sigma > 0 and cfg.fallback_rate_sigma > 0:
+                    assert self._last_t is not None
+                    dt = max(prep.frame.t - self._last_t, 1e-3)
+                    rot = (cfg.fallback_rate_sigma * dt) ** -2
+                    trans = (cfg.fallback_speed_sigma * dt) ** -2
+                    prior = np.diag([rot] * 3 + [trans] * 3)
+                result = self._fallback(kf.frame, prep.frame, T_kf_from_pred, prior)
+            else:
+                result = self._fallback(kf.frame, prep.frame, T_kf_from_pred)
             clock("fallback")
             if result is None:
                 return None, "fallback failed"
@@ -670,7 +717,14 @@ class RgbdOdometry:
         if not kf.visual:
             return True  # a picture with texture after depth-only keyframes: map it
         if track.method != "vo":
-            return True
+            # Vision failed against this keyframe but the fallback tracks: keep the keyframe
+            # (its depth) until the camera has moved on, then map afresh here.
+            dist, angle = relative_motion(np.eye(4), track.T_kf_from_cur)
+            return (
+                dist > cfg.fallback_keyframe_translation
+                or np.degrees(angle) > cfg.fallback_keyframe_rotation_deg
+                or t - kf.t > cfg.fallback_keyframe_interval
+            )
         if kf.first_inliers is None:
             kf.first_inliers = track.inliers
         dist, angle = relative_motion(np.eye(4), track.T_kf_from_cur)
