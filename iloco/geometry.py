@@ -113,6 +113,29 @@ def so3_left_jacobian_inverse(omega: ArrayLike) -> FloatArray:
     return np.eye(3) - 0.5 * K + d * (K @ K)
 
 
+def so3_interval_jacobians(phi: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """``(J, B)`` of a rotation that turns uniformly through ``phi`` over an interval.
+
+    With ``R(s) = Exp(s phi)`` for ``s`` in [0, 1]: ``J = int_0^1 R(s) ds`` (the left Jacobian)
+    carries a constant body-frame acceleration into velocity, and
+    ``B = int_0^1 int_0^s R(u) du ds = I/2 + c1 [phi]x + c2 [phi]x^2`` into position. The
+    simulator's IMU and the IMU odometry both integrate with these, so they agree exactly.
+    """
+    phi = np.asarray(phi, dtype=float)
+    th2 = float(phi @ phi)
+    th = np.sqrt(th2)
+    if th < 0.05:
+        # The closed forms cancel catastrophically near 0; these series are exact to double
+        # precision below 0.05 rad (next terms th^6 / 362880 and th^6 / 3628800).
+        c1 = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
+        c2 = 1.0 / 24.0 - th2 / 720.0 + th2 * th2 / 40320.0
+    else:
+        c1 = (th - np.sin(th)) / (th2 * th)
+        c2 = (0.5 * th2 - 1.0 + np.cos(th)) / (th2 * th2)
+    K = skew(phi)
+    return so3_left_jacobian(phi), 0.5 * np.eye(3) + c1 * K + c2 * (K @ K)
+
+
 def se3_exp(xi: ArrayLike) -> FloatArray:
     """Pose of the tangent vector ``xi = (omega, v)``."""
     xi = np.asarray(xi, dtype=float)

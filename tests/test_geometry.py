@@ -21,6 +21,7 @@ from iloco.geometry import (
     se3_log,
     skew,
     so3_exp,
+    so3_interval_jacobians,
     so3_left_jacobian,
     so3_left_jacobian_inverse,
     so3_log,
@@ -167,3 +168,15 @@ def test_backproject_depth_map_keeps_nan_and_checks_resolution():
     assert np.allclose(pts[2, 3], [(3 - 3.5) / 200 * 2, (2 - 2.5) / 200 * 2, 2.0])
     with pytest.raises(ValueError, match="scale them"):
         backproject_depth_map(np.ones((3, 4)), K)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-4, 0.03, 0.05, 0.3, 2.0])
+def test_interval_jacobians_are_the_integrals_of_a_uniform_turn(angle):
+    phi = np.array([0.3, -0.7, 0.2]) / np.linalg.norm([0.3, -0.7, 0.2]) * angle
+    s = (np.arange(4000) + 0.5) / 4000  # midpoint rule over [0, 1]
+    R = np.array([so3_exp(x * phi) for x in s])
+    J_num = R.mean(axis=0)
+    # B = int_0^1 (1 - u) R(u) du, the double integral with the order swapped.
+    B_num = np.einsum("n,nij->ij", 1.0 - s, R) / len(s)
+    J, B = so3_interval_jacobians(phi)
+    assert np.allclose(J, J_num, atol=1e-7) and np.allclose(B, B_num, atol=1e-7)

@@ -32,7 +32,6 @@ counted in :attr:`ImuOdometry.counts`.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -46,9 +45,8 @@ from iloco.geometry import (
     invert_pose,
     make_pose,
     project_to_so3,
-    skew,
     so3_exp,
-    so3_left_jacobian,
+    so3_interval_jacobians,
 )
 from iloco.odometry.base import PoseEstimate, TrackingState
 from iloco.types import Event, ImuSample, Trajectory
@@ -84,19 +82,7 @@ def interval_coefficients(
         return np.eye(3), 0.5 * np.eye(3)
     if scheme != "rotating":
         raise ValueError(f"scheme must be one of {SCHEMES}, not {scheme!r}")
-    phi = np.asarray(phi, dtype=float)
-    th2 = float(phi @ phi)
-    th = math.sqrt(th2)
-    if th < 0.05:
-        # The closed forms cancel catastrophically near 0; these series are exact to double
-        # precision below 0.05 rad (next terms th^6 / 362880 and th^6 / 3628800).
-        c1 = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
-        c2 = 1.0 / 24.0 - th2 / 720.0 + th2 * th2 / 40320.0
-    else:
-        c1 = (th - math.sin(th)) / (th2 * th)
-        c2 = (0.5 * th2 - 1.0 + math.cos(th)) / (th2 * th2)
-    K = skew(phi)
-    return so3_left_jacobian(phi), 0.5 * np.eye(3) + c1 * K + c2 * (K @ K)
+    return so3_interval_jacobians(phi)
 
 
 def imu_step(

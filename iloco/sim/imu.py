@@ -42,9 +42,8 @@ from numpy.typing import ArrayLike, NDArray
 from iloco.geometry import (
     GRAVITY_WORLD,
     STANDARD_GRAVITY,
-    skew,
     so3_exp,
-    so3_left_jacobian,
+    so3_interval_jacobians,
     so3_log,
 )
 from iloco.sim.motion import Motion
@@ -117,16 +116,7 @@ def _coefficients(phi: FloatArray, scheme: str) -> tuple[FloatArray, FloatArray]
         return np.eye(3), 0.5 * np.eye(3)
     if scheme != "rotating":
         raise ValueError(f"scheme must be one of {SCHEMES}, not {scheme!r}")
-    th2 = float(phi @ phi)
-    th = math.sqrt(th2)
-    if th < 0.05:  # Taylor series: the closed forms cancel catastrophically near 0
-        c1 = 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
-        c2 = 1.0 / 24.0 - th2 / 720.0 + th2 * th2 / 40320.0
-    else:
-        c1 = (th - math.sin(th)) / (th2 * th)
-        c2 = (th2 / 2.0 - 1.0 + math.cos(th)) / (th2 * th2)
-    K = skew(phi)
-    return so3_left_jacobian(phi), 0.5 * np.eye(3) + c1 * K + c2 * (K @ K)
+    return so3_interval_jacobians(phi)
 
 
 def integrate_imu(
