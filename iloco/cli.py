@@ -201,6 +201,20 @@ def convert_command(
         console.print(f"  [yellow]warning:[/] {warning}")
 
 
+def _load_slam_config(path: Path | None):
+    """The Slam configuration with the YAML overlay at ``path`` (defaults without one)."""
+    if path is None:
+        return None
+    from pydantic import ValidationError
+
+    from iloco.config import load_config
+
+    try:
+        return load_config(path)
+    except (OSError, ValueError, ValidationError) as err:
+        _fail(f"{path}: {err}")
+
+
 def _print_info(summary: dict) -> None:
     from rich.table import Table
 
@@ -357,16 +371,7 @@ def run_command(
 
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
-    slam_config = None
-    if config is not None:
-        from pydantic import ValidationError
-
-        from iloco.config import load_config
-
-        try:
-            slam_config = load_config(config)
-        except (OSError, ValueError, ValidationError) as err:
-            _fail(f"{config}: {err}")
+    slam_config = _load_slam_config(config)
     try:
         src = open_source(source, **_loader_options(option))
     except SourceError as err:
@@ -400,6 +405,102 @@ def run_command(
     if result.evaluation is not None:
         print_evaluation(result.evaluation, console)
     console.print(f"outputs in {out}/")
+
+
+@app.command("compare")
+def compare_command(
+    source: str = typer.Argument(
+        ..., help="A recording, dataset folder, KIND:PATH or sim:SCENARIO (with a reference)."
+    ),
+    out: Path = typer.Option(Path("iloco-compare"), "--out", help="Folder for the outputs."),
+    option: list[str] = typer.Option(
+        [], "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. duration=20."
+    ),
+    modes: str = typer.Option(
+        "imu,vo,fused", "--modes", help="Comma-separated modes to run: imu, vo, icp, fused."
+    ),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="YAML overlay of the fused mode's settings."
+    ),
+) -> None:
+    """Run several modes (IMU only, VO, fused) on the same source and compare their accuracy.
+
+    Each mode's outputs (those of `iloco run`) go to OUT/MODE/. OUT/figure6.md and
+    OUT/figure6.json hold the iLoco paper's Figure-6 table per mode (error at 10, 20, ...,
+    60 s, SE(3)-aligned on the first 2 s; one run per mode); OUT/compare.json each mode's
+    ATE RMSE, RPE drift and tracking states; OUT/trajectories.png every trajectory against
+    the reference, and the error over time.
+
+    **Examples**
+
+    - `iloco compare sim:room-loop -o duration=60 --out runs/compare`
+    - `iloco compare session.mcap --modes vo,fused --out runs/vo-vs-fused`
+    - `iloco compare ~/stray/2024-05-01 --modes imu,icp,fused -c slam.yaml`
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from iloco.compare import compare_modes
+    from iloco.eval.table import drift_rich_table
+    from iloco.run import FRONT_ENDS
+    from iloco.sources import SourceError
+    from iloco.sources.registry import open_source
+
+    mode_list = [m.strip() for m in modes.split(",") if m.strip()]
+    bad = [m for m in mode_list if m not in FRONT_ENDS]
+    if not mode_list or bad:
+        _fail(f"--modes takes a comma-separated list of {', '.join(FRONT_ENDS)}, not {modes!r}")
+    slam_config = _load_slam_config(config)
+    options = _loader_options(option)
+
+    def open_it():
+        return open_source(source, **dict(options))
+
+    try:
+        first_source = open_it()
+    except SourceError as err:
+        _fail(str(err))
+    if first_source.reference() is None:
+        _fail(f"{first_source.name} has no reference trajectory to compare against")
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[t]}"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=console, transient=True) as progress:
+        tasks: dict[str, int] = {}
+        starts: dict[str, float] = {}
+
+        def update(mode: str, t: float) -> None:
+            if mode not in tasks:
+                tasks[mode] = progress.add_task(f"{mode} on {first_source.name}", total=None, t="")
+                starts[mode] = t
+            progress.update(tasks[mode], t=f"{t - starts[mode]:.1f} s")
+
+        try:
+            result = compare_modes(open_it, mode_list, out, config=slam_config, progress=update)
+        except (SourceError, ValueError) as err:
+            _fail(str(err))
+    table = Table(title=f"{len(result.modes)} modes on {result.summary['source']}")
+    table.add_column("mode")
+    for name in ("ATE RMSE (m)", "ATE rot (deg)", "RPE drift (%)", "poses", "tracking"):
+        table.add_column(name, justify="right" if name != "tracking" else "left")
+    for mode in result.modes:
+        s = result.summary["modes"][mode]
+        drift = s["rpe_drift_percent"]
+        table.add_row(
+            mode,
+            f"{s['ate_rmse_m']:.4f}",
+            f"{s['ate_rotation_rmse_deg']:.3f}",
+            "" if drift is None else f"{drift:.2f}",
+            str(s["estimates"]),
+            ", ".join(f"{k} {v}" for k, v in s["tracking_states"].items()),
+        )
+    console.print(table)
+    for mode, drift_table in result.tables.items():
+        console.print(drift_rich_table(drift_table, title=f"Figure 6, {mode}"))
+    console.print(f"outputs in {out}/ (figure6.md, figure6.json, compare.json, trajectories.png)")
 
 
 config_app = typer.Typer(help="The fused pipeline's settings.", no_args_is_help=True)

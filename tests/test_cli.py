@@ -13,7 +13,7 @@ from iloco.cli import app
 from iloco.trajectory_io import write_kitti, write_tum
 
 runner = CliRunner()
-COMMANDS = ["eval", "info", "convert", "simulate", "run", "serve", "demo"]
+COMMANDS = ["eval", "info", "convert", "simulate", "run", "compare", "serve", "demo"]
 
 
 def test_top_level_help_lists_every_command():

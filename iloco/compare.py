@@ -1,0 +1,201 @@
+"""``iloco compare``: several modes (imu, vo, fused) over one source, side by side.
+
+Each mode runs with :func:`iloco.run.run_source` into ``DIR/<mode>/`` (every file of
+``iloco run``). Then, in ``DIR``:
+
+- ``figure6.md`` and ``figure6.json``: the iLoco paper's Figure-6 table per mode, the error
+  at 10, 20, ..., 60 s after an SE(3) alignment on the first 2 s (one run per mode, so
+  runs=1 and SD 0 at times within the session, empty rows past its end);
+- ``compare.json``: per mode, ATE RMSE, RPE drift % and the tracking states;
+- ``trajectories.png``: a top view of the reference and every mode's SE(3)-aligned
+  trajectory, and each mode's translation error over time.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from iloco.eval.drift import DEFAULT_TIMES, DriftTable, drift_table
+from iloco.run import FRONT_ENDS, RunResult, run_source, up_axis
+from iloco.sources.base import Source
+
+DEFAULT_MODES: tuple[str, ...] = ("imu", "vo", "fused")
+
+
+@dataclass
+class CompareResult:
+    out_dir: Path
+    modes: list[str]
+    runs: dict[str, RunResult]
+    tables: dict[str, DriftTable]
+    summary: dict  # the content of compare.json
+
+
+def compare_modes(
+    source: Source | Callable[[], Source],
+    modes: Sequence[str] = DEFAULT_MODES,
+    out_dir: str | Path = "iloco-compare",
+    config=None,
+    progress: Callable[[str, float], None] | None = None,
+    times: Sequence[float] = DEFAULT_TIMES,
+) -> CompareResult:
+    """Run every mode over ``source`` and write the comparison files in ``out_dir``.
+
+    ``source`` is a source or a function opening one; a function is called once per mode,
+    so a source that can be iterated only once still works. ``config``: the fused mode's
+    :class:`iloco.config.SlamConfig`; ``progress(mode, t)`` is called per event.
+    """
+    modes = list(dict.fromkeys(modes))
+    if not modes:
+        raise ValueError("no mode to compare")
+    unknown = [m for m in modes if m not in FRONT_ENDS]
+    if unknown:
+        raise ValueError(
+            f"unknown mode(s) {', '.join(unknown)}; choose from {', '.join(FRONT_ENDS)}"
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs: dict[str, RunResult] = {}
+    src: Source | None = None
+    for mode in modes:
+        src = source() if callable(source) else source
+        if src.reference() is None:
+            raise ValueError(f"{src.name} has no reference trajectory to compare against")
+        update = None if progress is None else (lambda t, m=mode: progress(m, t))
+        result = run_source(src, mode, out / mode, progress=update, config=config)
+        if result.evaluation is None:
+            reason = result.summary.get("evaluation_error", "no evaluation")
+            raise ValueError(f"the {mode} trajectory cannot be scored: {reason}")
+        runs[mode] = result
+    assert src is not None
+    up = up_axis(src.metadata)
+    tables = {
+        mode: drift_table(
+            [(r.evaluation.reference, r.trajectory)],
+            times,
+            up=up,
+            max_diff=r.evaluation.max_diff,
+            names=[mode],
+        )
+        for mode, r in runs.items()
+    }
+    summary = {
+        "source": src.name,
+        "up": list(up),
+        "modes": {mode: _mode_summary(r) for mode, r in runs.items()},
+    }
+    (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    figure6 = {
+        "source": src.name,
+        "times": [float(t) for t in times],
+        "modes": {mode: table.as_dict() for mode, table in tables.items()},
+    }
+    (out / "figure6.json").write_text(json.dumps(figure6, indent=2) + "\n")
+    (out / "figure6.md").write_text(figure6_markdown(src.name, tables))
+    plot_comparison(runs, out / "trajectories.png", up=up)
+    return CompareResult(out, modes, runs, tables, summary)
+
+
+def _mode_summary(result: RunResult) -> dict:
+    ev = result.evaluation.as_dict()
+    return {
+        "ate_rmse_m": ev["ate"]["rmse"],
+        "ate_rotation_rmse_deg": ev["ate_rotation_deg"]["rmse"],
+        # Drift per distance travelled; None where the reference was too short for
+        # per-metre pairs and the RPE fell back to consecutive frames.
+        "rpe_drift_percent": (
+            _finite(ev["rpe"]["drift_percent"]) if ev["rpe"]["delta_unit"] == "m" else None
+        ),
+        "rpe_delta": f"{ev['rpe']['delta']:g} {ev['rpe']['delta_unit']}",
+        "rpe_translation_rmse_m": ev["rpe"]["translation"]["rmse"],
+        "matched": ev["matched"],
+        "estimates": result.summary["estimates"],
+        "tracking_states": result.summary["tracking_states"],
+        "real_time_factor": result.summary["real_time_factor"],
+        "out_dir": str(result.out_dir),
+    }
+
+
+def _finite(value: float | None) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
+def figure6_markdown(source_name: str, tables: dict[str, DriftTable]) -> str:
+    """One section per mode: the Figure-6 table (mean ± SD over runs, here one per mode)."""
+    first = next(iter(tables.values()))
+    lines = [
+        f"## Figure 6: error over time on {source_name}",
+        "",
+        f"Each mode's trajectory is SE(3)-aligned to the reference on its first "
+        f"{first.align_seconds:g} s; errors are mean ± SD over runs (one run per mode, so the "
+        "SD is 0); rows past the end of the session are empty.",
+        "",
+    ]
+    for mode, table in tables.items():
+        lines.append(table.to_markdown(title=mode))
+    return "\n".join(lines)
+
+
+def plot_comparison(runs: dict[str, RunResult], path: str | Path, up=(0.0, 0.0, 1.0)) -> Path:
+    """Top view of the reference and every SE(3)-aligned trajectory; error over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from iloco.eval.plot import _top_view_axes
+
+    a, b = _top_view_axes(up)
+    names = "xyz"
+    colours = {"imu": "tab:orange", "vo": "tab:blue", "icp": "tab:purple", "fused": "tab:red"}
+    fig, (ax_top, ax_err) = plt.subplots(
+        1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1, 1.3]}
+    )
+    # The longest matched reference is drawn; every mode's is a subset of the same poses.
+    reference = max((r.evaluation.reference for r in runs.values()), key=len)
+    t0 = min(float(r.evaluation.reference.timestamps[0]) for r in runs.values())
+    ax_top.plot(
+        reference.positions[:, a],
+        reference.positions[:, b],
+        "k--",
+        lw=1.2,
+        zorder=5,
+        label="reference",
+    )
+    ax_top.plot(reference.positions[0, a], reference.positions[0, b], "go", label="start")
+    for mode, r in runs.items():
+        ev = r.evaluation
+        rmse = float(np.sqrt(np.mean(ev.ate_translation**2)))
+        colour = colours.get(mode)
+        ax_top.plot(
+            ev.aligned.positions[:, a],
+            ev.aligned.positions[:, b],
+            "-",
+            color=colour,
+            lw=1.1,
+            label=f"{mode} (ATE {rmse:.3f} m)",
+        )
+        ax_err.plot(
+            ev.reference.timestamps - t0, ev.ate_translation, "-", color=colour, lw=1.0, label=mode
+        )
+    ax_top.set_xlabel(f"{names[a]} (m)")
+    ax_top.set_ylabel(f"{names[b]} (m)")
+    ax_top.set_aspect("equal", adjustable="datalim")
+    ax_top.grid(True, alpha=0.3)
+    ax_top.legend(loc="best", fontsize=8)
+    ax_top.set_title("top view (SE(3)-aligned)")
+    ax_err.set_xlabel("time (s)")
+    ax_err.set_ylabel("translation error (m)")
+    ax_err.grid(True, alpha=0.3)
+    ax_err.legend(loc="upper left", fontsize=8)
+    ax_err.set_title("translation error over time (SE(3)-aligned)")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

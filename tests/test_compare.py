@@ -1,0 +1,88 @@
+"""``iloco compare``: imu, vo and fused on one simulated session, and the Figure-6 table."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from iloco.cli import app
+from iloco.eval import evaluate
+from iloco.eval.drift import DEFAULT_TIMES
+from iloco.recording import SessionReader
+from iloco.run import up_axis
+from iloco.trajectory_io import read_tum
+
+runner = CliRunner()
+
+#: A small, short session: 10.6 s (so the 10 s row exists), 15 fps, quarter-size pictures.
+SESSION = dict(duration=10.6, fps=15.0, colour_size=(320, 180), depth_size=(160, 90))
+
+
+@pytest.fixture(scope="module")
+def compared(simulated, tmp_path_factory):
+    path = simulated("room-loop", **SESSION)
+    out = tmp_path_factory.mktemp("compare")
+    result = runner.invoke(app, ["compare", str(path), "--out", str(out)], terminal_width=150)
+    assert result.exit_code == 0, result.output
+    return path, out, result.output
+
+
+def test_compare_writes_every_file(compared):
+    _, out, output = compared
+    for mode in ("imu", "vo", "fused"):
+        for name in ("trajectory.tum", "reference.tum", "metrics.json", "run.json"):
+            assert (out / mode / name).exists(), f"{mode}/{name}"
+    png = (out / "trajectories.png").read_bytes()
+    assert png.startswith(b"\x89PNG") and len(png) > 10_000
+    markdown = (out / "figure6.md").read_text()
+    for mode in ("imu", "vo", "fused"):
+        assert f"### {mode}" in markdown
+        assert f"Figure 6, {mode}" in output
+    assert "ATE RMSE" in output
+
+
+def test_figure6_has_one_row_per_time_with_one_run(compared):
+    _, out, _ = compared
+    figure6 = json.loads((out / "figure6.json").read_text())
+    assert figure6["times"] == list(DEFAULT_TIMES)
+    assert set(figure6["modes"]) == {"imu", "vo", "fused"}
+    for mode, table in figure6["modes"].items():
+        assert table["runs"] == [mode] and table["align_seconds"] == 2.0
+        rows = table["rows"]
+        assert [r["time"] for r in rows] == list(DEFAULT_TIMES)
+        # 10 s is within the 10.6 s session, 20..60 s are past its end.
+        assert rows[0]["runs"] == 1 and rows[0]["translation_sd"] == 0.0
+        assert rows[0]["translation_mean"] >= 0 and rows[0]["yaw_sd_deg"] == 0.0
+        for row in rows[1:]:
+            assert row["runs"] == 0 and row["translation_mean"] is None
+    markdown = (out / "figure6.md").read_text()
+    assert markdown.count("| 10 | 1 | ") == 3
+    assert markdown.count("| 60 | 0 | | |") == 3
+
+
+def test_compare_json_matches_evaluate_and_imu_drifts_most(compared):
+    path, out, _ = compared
+    summary = json.loads((out / "compare.json").read_text())
+    up = up_axis(SessionReader(path).metadata)
+    assert summary["up"] == list(up)
+    for mode in ("imu", "vo", "fused"):
+        s = summary["modes"][mode]
+        ev = evaluate(
+            read_tum(out / mode / "reference.tum"), read_tum(out / mode / "trajectory.tum"), up=up
+        )
+        expected = float(np.sqrt(np.mean(ev.ate_translation**2)))
+        assert s["ate_rmse_m"] == pytest.approx(expected, rel=1e-3, abs=1e-5)
+        assert sum(s["tracking_states"].values()) > 0
+    figure6 = json.loads((out / "figure6.json").read_text())["modes"]
+    at10 = {mode: figure6[mode]["rows"][0]["translation_mean"] for mode in figure6}
+    assert at10["imu"] > at10["vo"]
+    assert summary["modes"]["imu"]["ate_rmse_m"] > summary["modes"]["vo"]["ate_rmse_m"]
+
+
+def test_compare_rejects_unknown_mode(tmp_path):
+    result = runner.invoke(
+        app, ["compare", "sim:room-loop", "--modes", "imu,warp", "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 2
+    assert "--modes" in result.output
