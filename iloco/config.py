@@ -53,8 +53,9 @@ class SmootherConfig(_Model):
     kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     #: "auto": from the source (simulator, EuRoC, iPhone); or one of the named IMUs.
     imu: Literal["auto", "sim", "euroc", "iphone"] = "auto"
-    #: Every front-end keyframe is a smoother keyframe, and so is every Nth frame.
-    keyframe_every: int = Field(3, ge=1)
+    #: Every front-end keyframe is a smoother keyframe, and so is the first frame this long
+    #: (s) after the last one: 10 Hz whatever the camera's rate (30 Hz simulator, 60 Hz Stray).
+    keyframe_interval_s: float = Field(0.1, gt=0)
     #: Floors on the front end's relative-pose sigmas (rad, m): its covariances come from
     #: one frame's residuals and do not know the keyframe map's own error.
     min_sigma_rotation: float = 0.002

@@ -16,10 +16,10 @@ then
    world is the first camera's frame (outputs say so in ``world_frame``);
 3. replays the buffered frames and IMU through the smoother and goes on live.
 
-**Fusion.** Smoother keyframes are the front end's keyframes plus every
-``smoother.keyframe_every``-th frame. A keyframe gets the front end's own measurement
-``T_ref_from_cam`` (with its covariance, floored) when its reference is a smoother keyframe
-still in the window, else the composition of the front end's poses since the previous
+**Fusion.** Smoother keyframes are the front end's keyframes plus the first frame
+``smoother.keyframe_interval_s`` after the last keyframe. A keyframe gets the front end's own
+measurement ``T_ref_from_cam`` (with its covariance, floored) when its reference is a smoother
+keyframe still in the window, else the composition of the front end's poses since the previous
 keyframe. The smoother's relative estimates between consecutive keyframes become the global
 :class:`~iloco.backend.pose_graph.PoseGraph`'s odometry (``pose_graph.delay_keyframes`` late,
 when they are well smoothed); :meth:`Slam.add_loop` is where loop closures come in.
@@ -152,7 +152,6 @@ class Slam:
         self._keyframes: list[_Keyframe] = []
         self._kf_by_stamp: dict[float, int] = {}
         self._fused: list[_Fused] = []
-        self._since_keyframe = 0
         self._odometry_done = 0  # pose-graph odometry added up to this keyframe
         self._online: list[tuple[float, FloatArray, str]] = []  # t, T_world_cam, phase
         self._T_world_from_fe = np.eye(4)
@@ -493,7 +492,6 @@ class Slam:
             )
         )
         self._kf_by_stamp[rec.stamp] = index
-        self._since_keyframe = 0
         self.stats.keyframes += 1
 
     def _floored(self, cov: FloatArray | None) -> FloatArray | None:
@@ -512,9 +510,10 @@ class Slam:
         while self._imu_queue and self._imu_queue[0].t <= t:
             sm.add_imu(self._imu_queue.popleft())
         last = self._keyframes[-1]
-        self._since_keyframe += 1
         tracked = est.state in (TrackingState.OK, TrackingState.RECOVERED)
-        want_kf = est.keyframe or self._since_keyframe >= self.config.smoother.keyframe_every
+        # 0.9: stamps jitter (the app's send times), and a keyframe one frame late is a waste.
+        due = t - last.t >= 0.9 * self.config.smoother.keyframe_interval_s
+        want_kf = est.keyframe or due
         is_kf = want_kf and t > last.t + 1e-3
         state_value = "fused"
         state = None

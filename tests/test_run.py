@@ -22,7 +22,7 @@ def test_fused_icp_and_imu_on_real_stray_data(shared_data, tmp_path):
     assert abs(fused["time_offset_applied_s"]) < 0.01
     assert "gravity-aligned" in fused["world_frame"]
     ate = result.evaluation.as_dict()["ate"]["rmse"]
-    assert ate < 0.058  # honest margin over 5.31 cm, below ICP's 6.35
+    assert ate < 0.053  # measured 4.98 cm (keyframes at 10 Hz); ICP alone gets 6.35
     for name in ("trajectory.tum", "trajectory_online.tum", "timings.json", "config.yaml"):
         assert (tmp_path / name).exists(), name
     online = read_tum(tmp_path / "trajectory_online.tum")
@@ -37,4 +37,4 @@ def test_run_defaults_to_fused_and_config_dump():
     assert "fused" in help_text
     result = runner.invoke(app, ["config", "dump"])
     assert result.exit_code == 0
-    assert "keyframe_every" in result.output and "time_offset" in result.output
+    assert "keyframe_interval_s" in result.output and "time_offset" in result.output

@@ -75,9 +75,9 @@ def test_add_loop_reaches_the_pose_graph(room_loop_app):
 
 def test_config_overlay_and_dump(tmp_path):
     path = tmp_path / "my.yaml"
-    path.write_text("smoother:\n  keyframe_every: 5\ntime_offset:\n  mode: fixed\n")
+    path.write_text("smoother:\n  keyframe_interval_s: 0.2\ntime_offset:\n  mode: fixed\n")
     cfg = load_config(path)
-    assert cfg.smoother.keyframe_every == 5 and cfg.time_offset.mode == "fixed"
+    assert cfg.smoother.keyframe_interval_s == 0.2 and cfg.time_offset.mode == "fixed"
     assert cfg.smoother.lag_s == SlamConfig().smoother.lag_s
     assert load_config(None, {"front_end": "icp"}).front_end == "icp"
     round_trip = tmp_path / "dump.yaml"
