@@ -98,7 +98,9 @@ class RgbdVoConfig:
     max_angular_rate: float | None = 8.0
     #: A visual pose from fewer inliers than this that strays from the prediction by more
     #: than ``weak_max_correction`` (m, deg) is doubted: the fallback is tried instead.
-    weak_inliers: int = 150
+    #: Off (0) by default: 150 helped textureless (104 -> 75 cm) but cost room-loop
+    #: (9.4 -> 16.4 cm over 60 s), where good vision was overruled by ICP.
+    weak_inliers: int = 0
     weak_max_correction: tuple[float, float] = (0.05, 5.0)
     #: New keyframe when the inliers fall below this fraction of those of the first frame
     #: tracked against the keyframe (how much of what it could see is still in view) ...
