@@ -136,6 +136,22 @@ def so3_interval_jacobians(phi: ArrayLike) -> tuple[FloatArray, FloatArray]:
     return so3_left_jacobian(phi), 0.5 * np.eye(3) + c1 * K + c2 * (K @ K)
 
 
+#: How a strapdown integrator turns the body during one IMU interval: "rotating" (uniformly,
+#: exact for the simulator's samples) or "euler" (held at the start, as GTSAM preintegrates).
+IMU_SCHEMES: tuple[str, ...] = ("rotating", "euler")
+
+
+def interval_coefficients(
+    phi: ArrayLike, scheme: str = "rotating"
+) -> tuple[FloatArray, FloatArray]:
+    """``(J, B)`` of the velocity and position updates for the rotation increment ``phi``."""
+    if scheme == "euler":
+        return np.eye(3), 0.5 * np.eye(3)
+    if scheme != "rotating":
+        raise ValueError(f"scheme must be one of {IMU_SCHEMES}, not {scheme!r}")
+    return so3_interval_jacobians(phi)
+
+
 def se3_exp(xi: ArrayLike) -> FloatArray:
     """Pose of the tangent vector ``xi = (omega, v)``."""
     xi = np.asarray(xi, dtype=float)

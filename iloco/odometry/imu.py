@@ -40,19 +40,20 @@ from numpy.typing import ArrayLike, NDArray
 
 from iloco.geometry import (
     GRAVITY_WORLD,
+    IMU_SCHEMES,
     R_CAM_FROM_DEV,
     STANDARD_GRAVITY,
+    interval_coefficients,
     invert_pose,
     make_pose,
     project_to_so3,
     so3_exp,
-    so3_interval_jacobians,
 )
 from iloco.odometry.base import PoseEstimate, TrackingState
 from iloco.types import Event, ImuSample, Trajectory
 
 FloatArray = NDArray[np.float64]
-SCHEMES = ("rotating", "euler")
+SCHEMES = IMU_SCHEMES
 #: T_dev_from_cam of an iPhone (rotation only: the centimetre lever arm is neglected).
 T_DEV_FROM_CAM = make_pose(R_CAM_FROM_DEV.T)
 
@@ -72,17 +73,6 @@ class ImuState:
     @property
     def T_world_from_cam(self) -> FloatArray:
         return self.T_world_from_dev @ T_DEV_FROM_CAM
-
-
-def interval_coefficients(
-    phi: ArrayLike, scheme: str = "rotating"
-) -> tuple[FloatArray, FloatArray]:
-    """``(J, B)`` of the velocity and position updates for the rotation increment ``phi``."""
-    if scheme == "euler":
-        return np.eye(3), 0.5 * np.eye(3)
-    if scheme != "rotating":
-        raise ValueError(f"scheme must be one of {SCHEMES}, not {scheme!r}")
-    return so3_interval_jacobians(phi)
 
 
 def imu_step(

@@ -41,16 +41,17 @@ from numpy.typing import ArrayLike, NDArray
 
 from iloco.geometry import (
     GRAVITY_WORLD,
+    IMU_SCHEMES,
     STANDARD_GRAVITY,
+    interval_coefficients,
     so3_exp,
-    so3_interval_jacobians,
     so3_log,
 )
 from iloco.sim.motion import Motion
 from iloco.types import ImuSample
 
 FloatArray = NDArray[np.float64]
-SCHEMES = ("rotating", "euler")
+SCHEMES = IMU_SCHEMES
 
 
 @dataclass(frozen=True)
@@ -110,15 +111,6 @@ class ImuRecord:
         return -STANDARD_GRAVITY * self.user_accel_g
 
 
-def _coefficients(phi: FloatArray, scheme: str) -> tuple[FloatArray, FloatArray]:
-    """(A, B) of the velocity and position updates for the rotation increment phi."""
-    if scheme == "euler":
-        return np.eye(3), 0.5 * np.eye(3)
-    if scheme != "rotating":
-        raise ValueError(f"scheme must be one of {SCHEMES}, not {scheme!r}")
-    return so3_interval_jacobians(phi)
-
-
 def integrate_imu(
     t: ArrayLike,
     gyro: ArrayLike,
@@ -152,7 +144,7 @@ def integrate_imu(
     for k in range(n - 1):
         dt = t[k + 1] - t[k]
         phi = gyro[k] * dt
-        A, B = _coefficients(phi, scheme)
+        A, B = interval_coefficients(phi, scheme)
         v[k + 1] = v[k] + g * dt + R[k] @ (A @ accel[k]) * dt
         p[k + 1] = p[k] + v[k] * dt + 0.5 * g * dt * dt + R[k] @ (B @ accel[k]) * dt * dt
         R[k + 1] = R[k] @ so3_exp(phi)
@@ -213,7 +205,7 @@ def synthesize_imu(
         phi = so3_log(R[k].T @ R[k + 1])
         w[k] = phi / dt[k]
         # Solve with the integrator's own matrix, so that integration undoes it to round-off.
-        A = _coefficients(phi, scheme)[0]
+        A = interval_coefficients(phi, scheme)[0]
         f[k] = np.linalg.solve(A, R[k].T @ (acc_mean[k] - GRAVITY_WORLD))
         grav[k] = np.linalg.solve(A, R[k].T @ GRAVITY_WORLD) / STANDARD_GRAVITY
 
