@@ -93,11 +93,6 @@ def encode_pictures(
     return out
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
-    return float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
-
-
 class SyntheticSource:
     """2 s of smooth textured pictures at 30 fps, distinct depth maps, 100 Hz fused IMU."""
 

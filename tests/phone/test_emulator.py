@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from phone_helpers import SyntheticSource, psnr
+from phone_helpers import SyntheticSource
 from phone_helpers import make_server as _make_server
 
 from iloco.phone.emulator import (
@@ -18,6 +18,7 @@ from iloco.phone.emulator import (
 from iloco.recording import SessionReader
 from iloco.recording import schema as s
 from iloco.types import ImuSample, RgbdFrame
+from iloco.video import psnr
 
 make_server = _make_server  # the fixture (see phone_helpers)
 

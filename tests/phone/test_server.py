@@ -10,7 +10,6 @@ import pytest
 from phone_helpers import (
     connect,
     encode_pictures,
-    psnr,
     spec_imu_packet,
     spec_video_packet,
     textured,
@@ -20,6 +19,7 @@ from phone_helpers import make_server as _make_server
 from iloco.recording import SessionReader
 from iloco.recording import schema as s
 from iloco.types import ImuSample, RgbdFrame
+from iloco.video import psnr
 
 make_server = _make_server  # the fixture (see phone_helpers)
 
