@@ -662,6 +662,48 @@ def demo_command(
     )
 
 
+@app.command("report")
+def report_command(
+    run_dir: Path = typer.Argument(
+        ..., help="A folder of `iloco run`, `iloco compare` or `iloco serve`.", file_okay=False
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", help="Where to write the page (default RUN_DIR/report.html)."
+    ),
+    times: str = typer.Option(
+        "10,20,30,40,50,60", "--times", help="Times (s) of the Figure-6 table, comma-separated."
+    ),
+) -> None:
+    """A self-contained HTML report of a run: accuracy, trajectories, timing, tracking.
+
+    The Figure-6 table per mode, the trajectory against the reference from above, the error
+    over time, RPE, timing histograms, tracking losses, loop closures, the camera-IMU time
+    offset, and a live session's drops and latency, recomputed from the folder's files with
+    `iloco.eval`. One file, readable offline (figures inline, no scripts, no network).
+
+    **Examples**
+
+    - `iloco report iloco-run`
+    - `iloco report /tmp/cmp --out /tmp/cmp.html`
+    - `iloco report iloco-run --times 5,10,15`
+    """
+    from iloco.report import NotARunFolder, write_report
+
+    try:
+        grid = [float(t) for t in times.split(",") if t.strip()]
+    except ValueError:
+        _fail(f"--times must be numbers separated by commas, not {times!r}")
+    if not grid or any(t <= 0 for t in grid):
+        _fail(f"--times must be positive numbers separated by commas, not {times!r}")
+    try:
+        path = write_report(run_dir, out, times=grid)
+    except NotARunFolder as err:
+        _fail(str(err))
+    except OSError as err:
+        _fail(f"cannot write the report: {err}")
+    console.print(f"report: {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
 def main() -> None:
     app()
 
