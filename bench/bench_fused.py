@@ -2,7 +2,9 @@
 
 1. The simulator's room-loop with the iLoco app's stamps (video late by ~30 ms, userAcceleration
    without gravity): the Slam object's final (pose-graph) and online trajectories against the
-   same run's VO front end alone, and the estimated camera-IMU time offset against the truth.
+   same run's VO front end alone, and the estimated camera-IMU time offset (at the start
+   and the final one the outputs carry) against the truth; real-time factor and the back
+   end's share of the time (everything in Slam but the front end).
 2. ``iphone-stray-16s`` (real LiDAR depth and iPhone IMU, moving start, no colour): fused
    (ICP + IMU) against ICP alone, both against ARKit. Skipped when the shared data is absent.
 
@@ -33,6 +35,23 @@ def _ate(ref, traj) -> float:
     return float(evaluate(ref, traj).as_dict()["ate"]["rmse"])
 
 
+def _back_end_share(slam: Slam) -> dict:
+    """Per frame: the front end's and the back end's (everything else in Slam) time, and
+    the back end's share of the total, from :meth:`Slam.timings`."""
+    stages = slam.timings()["stages_ms"]
+    front, back = stages["front_end_ms"], stages.get("back_end_ms", {"mean": 0.0, "median": 0.0})
+    imu = stages.get("imu_estimate_ms", {"mean": 0.0, "count": 0})
+    total = front["mean"] * front["count"] + back["mean"] * back.get("count", 0)
+    total += imu["mean"] * imu["count"]
+    return {
+        "front_end_ms_per_frame": front["mean"],
+        "back_end_ms_per_frame": back["mean"],
+        "back_end_median_ms": back["median"],
+        "imu_estimate_median_ms": imu.get("median"),
+        "back_end_share": (total - front["mean"] * front["count"]) / total if total else None,
+    }
+
+
 def run(source) -> tuple[Slam, float]:
     slam = Slam(metadata=source.metadata)
     start = time.perf_counter()
@@ -54,9 +73,12 @@ def simulated(duration: float) -> dict:
         "ate_fused_final_m": _ate(ref, slam.final_trajectory()),
         "ate_fused_online_m": _ate(ref, slam.online_trajectory()),
         "time_offset_true_s": truth,
+        "time_offset_start_s": slam.offset_start_s,
         "time_offset_applied_s": slam.offset_s,
         "time_offset_refined_s": slam.time_offset_refined.offset_s,
         "wall_s": wall,
+        "real_time_factor": duration / wall,
+        **_back_end_share(slam),
         "summary": slam.summary(),
         "stages_ms": slam.timings()["stages_ms"],
     }
@@ -77,9 +99,12 @@ def stray() -> dict | None:
         "ate_front_end_m": _ate(ref, icp),
         "ate_fused_final_m": _ate(ref, slam.final_trajectory()),
         "ate_fused_online_m": _ate(ref, slam.online_trajectory()),
+        "time_offset_start_s": slam.offset_start_s,
         "time_offset_applied_s": slam.offset_s,
         "time_offset_refined_s": slam.time_offset_refined.offset_s,
         "wall_s": wall,
+        "real_time_factor": float(ref.timestamps[-1] - ref.timestamps[0]) / wall,
+        **_back_end_share(slam),
         "summary": slam.summary(),
         "stages_ms": slam.timings()["stages_ms"],
     }
@@ -97,10 +122,13 @@ def main() -> None:
     if real is not None:
         results.append(real)
     table = Table(title="fused vs front end alone (ATE RMSE, SE(3)-aligned)")
-    for col in ("session", "front end", "fused final", "fused online", "ratio", "offset"):
+    cols = ("session", "front end", "fused final", "fused online", "ratio", "offset", "speed")
+    for col in cols:
         table.add_column(col)
     for r in results:
-        offset = f"{1e3 * r['time_offset_applied_s']:.1f} ms"
+        offset = (
+            f"{1e3 * r['time_offset_start_s']:.1f} -> {1e3 * r['time_offset_applied_s']:.1f} ms"
+        )
         if "time_offset_true_s" in r:
             offset += f" (true {1e3 * r['time_offset_true_s']:.1f})"
         table.add_row(
@@ -110,6 +138,7 @@ def main() -> None:
             f"{100 * r['ate_fused_online_m']:.2f} cm",
             f"{r['ratio_final_to_front_end']:.2f}x",
             offset,
+            f"{r['real_time_factor']:.2f}x real time, back end {100 * r['back_end_share']:.0f} %",
         )
     Console().print(table)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -22,19 +22,35 @@ class _Model(BaseModel):
 class TimeOffsetConfig(_Model):
     """Camera-IMU time offset (frame stamp minus capture time on the IMU clock)."""
 
-    #: "auto": estimate it from the first ``window_s`` seconds; a number: use it as given.
+    #: "auto": estimate it online (:class:`iloco.time_offset.TimeOffsetTracker`), from the
+    #: first seconds of motion on, refined as more motion comes; "fixed": ``fixed_s``.
     mode: Literal["auto", "fixed"] = "auto"
     fixed_s: float = 0.0
-    #: Seconds of motion used: the pipeline runs vision only (and buffers the IMU) until then.
-    window_s: float = Field(6.0, gt=0)
-    #: ... and until the visual rotation rate's std reaches this (rad/s): a still or
-    #: slowly turning phone gives no peak to find.
-    min_rate_std: float = Field(0.2, ge=0)
-    #: Give up waiting for motion after this long (s) and use ``fixed_s``.
-    max_wait_s: float = Field(20.0, gt=0)
+    #: The pipeline runs vision only (and buffers the IMU) for at least this long (s) ...
+    window_s: float = Field(4.0, gt=0)
+    #: ... and until the estimate's standard error is below this (s): the phone must have
+    #: turned enough for the offset to be pinned down. Loose, because it is refined online
+    #: (a live session that drops frames has fewer pairs, hence a larger stated error).
+    max_sigma_s: float = Field(2.0e-3, gt=0)
+    #: ... and the visual rotation rate's std reaches this (rad/s).
+    min_rate_std: float = Field(0.05, ge=0)
+    #: Stop waiting after this long (s): the best estimate so far, however uncertain, is
+    #: used (``fixed_s`` if there is none) and refined as motion comes.
+    max_wait_s: float = Field(6.0, gt=0)
     search_min_s: float = -0.1
     search_max_s: float = 0.3
     step_s: float = Field(1e-3, gt=0)
+    #: Frames this far apart (s) make a pair: the rotation grows with it, the stamps' jitter
+    #: does not.
+    baseline_s: float = Field(0.1, gt=0)
+    #: While fusing, the estimate is asked again this often (s of stamps) ...
+    refine_every_s: float = Field(1.0, gt=0)
+    #: ... and applied to the frames from then on when its standard error is below this
+    #: (s) and it moved by more than ``refine_threshold_s`` ...
+    refine_max_sigma_s: float = Field(2.0e-3, gt=0)
+    refine_threshold_s: float = Field(2e-4, ge=0)
+    #: ... by at most this much at once (s): frame times must keep their order.
+    refine_max_step_s: float = Field(5e-3, gt=0)
 
 
 class InitConfig(_Model):
@@ -65,8 +81,10 @@ class SmootherConfig(_Model):
 
 
 class PoseGraphConfig(_Model):
-    #: Odometry from the smoother enters the graph this many keyframes late (better smoothed).
-    delay_keyframes: int = Field(5, ge=0)
+    #: Odometry from the smoother enters the graph this many keyframes late: smoothed by
+    #: 2.5 s of what came after (at 10 Hz keyframes; the smoother's lag is 3 s). Measured
+    #: final ATE, room-loop 60 s / Stray 16 s: 1.97 / 5.07 cm at 5, 1.82 / 4.56 at 25.
+    delay_keyframes: int = Field(25, ge=0)
     optimise_every: int = Field(10, ge=1)
 
 

@@ -1,12 +1,14 @@
 """The online Slam object: a visual front end and the IMU fused in GTSAM, one event at a time.
 
 **Flow.** Every frame goes to the visual front end (RGB-D VO; depth ICP for depth-only
-sources) at once. The IMU is buffered. For the first ``time_offset.window_s`` seconds the
+sources) at once. The IMU is buffered. For at least ``time_offset.window_s`` seconds the
 pipeline is *warming up*: it emits the front end's poses while it gathers what fusion needs,
 then
 
-1. estimates the camera-IMU **time offset** (:mod:`iloco.time_offset`) and from then on moves
-   every frame to its capture time on the IMU clock (``t = stamp - offset``);
+1. takes the camera-IMU **time offset** from the online estimator
+   (:class:`iloco.time_offset.TimeOffsetTracker`, fed every frame and IMU sample from the
+   start) once its standard error is below ``time_offset.max_sigma_s``, and from then on
+   moves every frame to its capture time on the IMU clock (``t = stamp - offset``);
 2. **initialises** the smoother at the first tracked frame: attitude from the front end's
    rotations and the accelerometer (gravity in the front end's world is
    ``mean(a_vis) - mean(R f)`` over the first second: still or moving, the same formula),
@@ -14,7 +16,13 @@ then
    from the first second when the phone is still. Gravity-removed input (the iLoco app's
    ``userAcceleration``) has no gravity to find: the smoother runs with gravity 0 and the
    world is the first camera's frame (outputs say so in ``world_frame``);
-3. replays the buffered frames and IMU through the smoother and goes on live.
+3. replays the buffered frames and IMU through the smoother and goes on live. The warm-up's
+   buffers are dropped then: from here on nothing grows with time but the outputs.
+
+**Time offset, refined.** The estimator keeps running; every ``refine_every_s`` its estimate
+is applied to the frames from then on (in steps of at most ``refine_max_step_s``, so frame
+times keep their order): the smoother always uses the current estimate. At the end, every
+frame of the final trajectory is stamped with the final estimate.
 
 **Fusion.** Smoother keyframes are the front end's keyframes plus the first frame
 ``smoother.keyframe_interval_s`` after the last keyframe. A keyframe gets the front end's own
@@ -24,11 +32,16 @@ keyframe. The smoother's relative estimates between consecutive keyframes become
 :class:`~iloco.backend.pose_graph.PoseGraph`'s odometry (``pose_graph.delay_keyframes`` late,
 when they are well smoothed); :meth:`Slam.add_loop` is where loop closures come in.
 
+**Estimates.** Every frame gives one (``info["phase"]``: "warmup", then "fused"); once fusing,
+every IMU sample gives one too (``"imu"``): the latest fused frame carried forward by the
+samples since (:class:`~iloco.backend.live.ImuPropagator`), so the live pose moves at IMU
+rate. IMU-rate estimates are only emitted, never part of the trajectories.
+
 **Outputs** (camera poses, capture times on the IMU clock): :meth:`Slam.online_trajectory`,
-what was emitted (the warm-up's front-end poses re-expressed once in the fused world and
-re-stamped with the estimated offset: one rigid transform and one time shift, their motion is
-what was emitted); :meth:`Slam.final_trajectory`: every fused frame, moved with its keyframe
-by the pose graph's correction.
+the frames' estimates as emitted (the warm-up's front-end poses re-expressed once in the fused
+world and re-stamped with the offset at the start: one rigid transform and one time shift,
+their motion is what was emitted); :meth:`Slam.final_trajectory`: every fused frame, moved
+with its keyframe by the pose graph's correction and stamped with the final offset.
 """
 
 from __future__ import annotations
@@ -41,16 +54,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.backend.imu_params import EUROC_ADIS16448, IPHONE, SIM_PHONE, ImuParams
+from iloco.backend.live import ImuPropagator
 from iloco.backend.pose_graph import PoseGraph
 from iloco.backend.smoother import VisualInertialSmoother
 from iloco.config import SlamConfig
 from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose, project_to_so3
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
-from iloco.time_offset import TimeOffsetEstimate, estimate_time_offset, visual_rates
+from iloco.time_offset import TimeOffsetEstimate, TimeOffsetTracker
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
 FloatArray = NDArray[np.float64]
 TRACKED = (TrackingState.OK, TrackingState.RECOVERED, TrackingState.INITIALISING)
+#: IMU-rate estimates' durations kept for the timing statistics (the latest ones).
+IMU_TIMES_KEPT = 20000
 
 
 def imu_params_for(name: str, metadata: dict) -> ImuParams:
@@ -87,7 +103,7 @@ class _Keyframe:
 
 @dataclass
 class _Fused:
-    t: float
+    stamp: float  # the frame's own stamp: the final offset moves it to capture time
     keyframe: int  # the latest smoother keyframe at or before this frame
     T_world_cam: FloatArray
 
@@ -96,11 +112,14 @@ class _Fused:
 class _Stats:
     frames: int = 0
     imu: int = 0
+    imu_estimates: int = 0
     keyframes: int = 0
     relative_direct: int = 0
     relative_composed: int = 0
     imu_only: int = 0
     per_frame: list = field(default_factory=list)
+    imu_ms: deque = field(default_factory=lambda: deque(maxlen=IMU_TIMES_KEPT))
+    imu_ms_max: float = 0.0
 
 
 def _fit_velocity(t: FloatArray, p: FloatArray) -> FloatArray:
@@ -117,6 +136,17 @@ def _slerp_rotations(t_knots: FloatArray, R: FloatArray, t_query: FloatArray) ->
 
     q = np.clip(t_query, t_knots[0], t_knots[-1])
     return Slerp(t_knots, Rotation.from_matrix(R))(q).as_matrix()
+
+
+def _stats_ms(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    return {
+        "count": int(v.size),
+        "mean": float(np.mean(v)),
+        "median": float(np.median(v)),
+        "p90": float(np.percentile(v, 90)),
+        "max": float(np.max(v)),
+    }
 
 
 class Slam:
@@ -141,24 +171,45 @@ class Slam:
         self._T_cam_from_dev = invert_pose(self.T_dev_from_cam)
         self.imu_params = imu_params_for(self.config.smoother.imu, self.metadata)
         self.gravity_removed: bool | None = None
+        cfg = self.config.time_offset
+        self._offset_tracker: TimeOffsetTracker | None = None
+        if cfg.mode == "auto":
+            self._offset_tracker = TimeOffsetTracker(
+                self._T_cam_from_dev[:3, :3],
+                search=(cfg.search_min_s, cfg.search_max_s),
+                step=cfg.step_s,
+                baseline_s=cfg.baseline_s,
+                max_sigma_s=cfg.max_sigma_s,
+                min_rate_std=cfg.min_rate_std,
+            )
+        #: The offset estimate fusion started with.
         self.time_offset: TimeOffsetEstimate | None = None
-        self.offset_s: float | None = None  # the offset applied (estimated or fixed)
+        #: The latest estimate (while running), the whole session's (after :meth:`finish`).
+        self.time_offset_refined: TimeOffsetEstimate | None = None
+        #: The offset in use (s): the start's, then each refinement; the final after finish.
+        self.offset_s: float | None = None
+        self.offset_start_s: float | None = None
+        self.offset_history: list[tuple[float, float]] = []  # (frame stamp, offset from then)
+        self._last_refine = -np.inf
         self.init_info: dict = {}
         self.smoother: VisualInertialSmoother | None = None
         self.graph = PoseGraph()
+        self.live = ImuPropagator()
+        # The warm-up's buffers, dropped once fusion starts.
         self._frames: list[_FrameRecord] = []
         self._imu_log: list[ImuSample] = []
+        self._last_imu_t = -np.inf
         self._imu_queue: deque[ImuSample] = deque()
         self._keyframes: list[_Keyframe] = []
-        self._kf_by_stamp: dict[float, int] = {}
+        self._kf_by_stamp: dict[float, int] = {}  # the recent keyframes only (the lag's)
         self._fused: list[_Fused] = []
         self._odometry_done = 0  # pose-graph odometry added up to this keyframe
+        self._smoothed: tuple[int, FloatArray] | None = None  # the last keyframe read so
+        self._relative_cov: dict[int, FloatArray] = {}  # j -> cov(j-1, j), until it is used
         self._online: list[tuple[float, FloatArray, str]] = []  # t, T_world_cam, phase
         self._T_world_from_fe = np.eye(4)
         self._finished = False
         self._last_offset_try = -np.inf
-        #: The offset estimated again over the whole session at the end (reported only).
-        self.time_offset_refined: TimeOffsetEstimate | None = None
         self.stats = _Stats()
 
     # --- the Odometry protocol ---------------------------------------------------------
@@ -167,17 +218,10 @@ class Slam:
         return self.smoother is not None
 
     def process(self, event: Event) -> PoseEstimate | None:
-        """Consume one event; a frame gives an estimate (IMU samples give None)."""
+        """Consume one event; a frame gives an estimate, and so does an IMU sample once
+        fusing (the live pose at IMU rate, ``info["phase"] == "imu"``)."""
         if isinstance(event, ImuSample):
-            self.stats.imu += 1
-            if self.gravity_removed is None:
-                self.gravity_removed = bool(event.gravity_removed)
-            if self._imu_log and event.t <= self._imu_log[-1].t:
-                return None  # repeated or out of order: the smoother would drop it too
-            self._imu_log.append(event)
-            if self.fusing:
-                self._imu_queue.append(event)
-            return None
+            return self._process_imu(event)
         if not isinstance(event, RgbdFrame):
             return None
         self.stats.frames += 1
@@ -188,19 +232,29 @@ class Slam:
         clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
         out = None
         if est is not None:
-            self._frames.append(_FrameRecord(event.t, est))
-            if not self.fusing and self._ready_to_fuse(event.t):
-                t0 = time.perf_counter()
-                self._start_fusion()
-                clock["start_fusion_ms"] = 1e3 * (time.perf_counter() - t0)
-            if self.fusing:
-                out = self._fuse_frame(self._frames[-1], clock)
+            t_back = time.perf_counter()
+            rec = _FrameRecord(event.t, est)
+            if self._offset_tracker is not None:
+                self._offset_tracker.add_frame(event.t, est.T_world_from_cam, est.state in TRACKED)
+            if not self.fusing:
+                self._frames.append(rec)
+                if self._ready_to_fuse(event.t):
+                    t0 = time.perf_counter()
+                    out = self._start_fusion()  # replays the buffered frames, this one too
+                    clock["start_fusion_ms"] = 1e3 * (time.perf_counter() - t0)
+                    if out is not None:
+                        self._online.append((out.t, out.T_world_from_cam, "fused"))
             else:
+                self._refine_offset(event.t)
+                out = self._fuse_frame(rec, clock)
+                self._reset_live(out.t, out.T_world_from_cam)
+            if out is None:
                 t = event.t - self.config.time_offset.fixed_s
                 T = est.T_world_from_cam
                 self._online.append((t, T, "warmup"))
                 info = {"phase": "warmup", "front_end_state": est.state.value}
                 out = PoseEstimate(t, T, est.state, keyframe=est.keyframe, info=info)
+            clock["back_end_ms"] = 1e3 * (time.perf_counter() - t_back)
         clock["total_ms"] = 1e3 * (time.perf_counter() - start)
         self.stats.per_frame.append(clock)
         return out
@@ -228,7 +282,7 @@ class Slam:
             return "first camera (OpenCV axes): gravity-removed IMU, gravity not observable"
         return "gravity-aligned z-up, origin at the first camera, its optical axis along +x"
 
-    def _meta(self, kind: str) -> dict:
+    def _meta(self, kind: str, offset: float | None) -> dict:
         return {
             "mode": self.mode,
             "kind": kind,
@@ -236,14 +290,17 @@ class Slam:
             "clock": "capture time on the IMU clock",
             "world_frame": self.world_frame,
             "gravity_removed": bool(self.gravity_removed),
-            "time_offset_s": self.offset_s,
+            "time_offset_s": offset,
         }
 
     def online_trajectory(self) -> Trajectory:
-        """What was emitted, causally (see the module docstring for the warm-up)."""
+        """What was emitted for the frames, causally (see the module docstring)."""
+        meta = self._meta("online", self.offset_start_s)
+        meta["time_offset_note"] = "each frame stamped with the offset in use when it came"
         if not self._online:
-            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)), self._meta("online"))
-        shift = 0.0 if self.offset_s is None else self.offset_s - self.config.time_offset.fixed_s
+            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)), meta)
+        start = self.offset_start_s
+        shift = 0.0 if start is None else start - self.config.time_offset.fixed_s
         times, poses = [], []
         for t, T, phase in self._online:
             if phase == "warmup":
@@ -253,46 +310,56 @@ class Slam:
                 times.append(t)
                 poses.append(T)
         order = np.argsort(times, kind="stable")
-        return Trajectory(np.array(times)[order], np.array(poses)[order], self._meta("online"))
+        return Trajectory(np.array(times)[order], np.array(poses)[order], meta)
 
     def finish(self) -> None:
-        """End of the stream: start fusion if it never did, flush the pose graph."""
+        """End of the stream: start fusion if it never did, take the whole session's time
+        offset for the final outputs, flush the pose graph."""
         if self._finished:
             return
         if not self.fusing and self._frames and self._imu_log:
             self._start_fusion()
-        if self._frames and self._imu_log and self.config.time_offset.mode == "auto":
-            self.time_offset_refined = self._estimate_offset(keep=False)
+        if self._offset_tracker is not None:
+            bound = self.config.time_offset.refine_max_sigma_s
+            self.time_offset_refined = self._offset_tracker.estimate(bound)
+            if self.time_offset_refined.ok and self.offset_s is not None:
+                self.offset_s = self.time_offset_refined.offset_s
         if self.fusing:
             self._flush_graph(final=True)
             self.graph.optimise()
         self._finished = True
 
     def final_trajectory(self) -> Trajectory:
-        """Every fused frame, moved with its keyframe by the pose graph's correction."""
+        """Every fused frame, moved with its keyframe by the pose graph's correction, at
+        ``stamp - final offset``."""
         self.finish()
         if not self._fused:
             return self.online_trajectory()
         corrections = {}
         for kf in self._keyframes:
             corrections[kf.index] = self.graph.pose(kf.index) @ invert_pose(kf.T_world_dev_online)
-        times = np.array([f.t for f in self._fused])
+        times = np.array([f.stamp for f in self._fused]) - self.offset_s
         poses = np.array([corrections[f.keyframe] @ f.T_world_cam for f in self._fused])
         order = np.argsort(times, kind="stable")
-        return Trajectory(times[order], poses[order], self._meta("final (pose graph)"))
+        meta = self._meta("final (pose graph)", self.offset_s)
+        return Trajectory(times[order], poses[order], meta)
 
     def summary(self) -> dict:
+        def est(e: TimeOffsetEstimate | None) -> dict | None:
+            return None if e is None else e.as_dict()
+
         return {
-            "time_offset": None if self.time_offset is None else self.time_offset.as_dict(),
+            "time_offset": est(self.time_offset),
+            "time_offset_refined": est(self.time_offset_refined),
+            "time_offset_start_s": self.offset_start_s,
             "time_offset_applied_s": self.offset_s,
-            "time_offset_refined": None
-            if self.time_offset_refined is None
-            else self.time_offset_refined.as_dict(),
+            "time_offset_changes": [[s, o] for s, o in self.offset_history],
             "init": self.init_info,
             "imu_params": self.imu_params.name,
             "world_frame": self.world_frame,
             "frames": self.stats.frames,
             "imu_samples": self.stats.imu,
+            "imu_rate_estimates": self.stats.imu_estimates,
             "keyframes": self.stats.keyframes,
             "relative_factors": {
                 "direct": self.stats.relative_direct,
@@ -303,23 +370,62 @@ class Slam:
         }
 
     def timings(self) -> dict:
-        """Per-stage statistics (ms) and the per-frame record."""
+        """Per-stage statistics (ms), the IMU-rate estimates' (the latest ones), and the
+        per-frame record. ``back_end_ms`` is everything but the front end."""
         stages: dict[str, list[float]] = {}
         for rec in self.stats.per_frame:
             for k, v in rec.items():
                 if k.endswith("_ms"):
                     stages.setdefault(k, []).append(v)
-        table = {
-            k: {
-                "count": len(v),
-                "mean": float(np.mean(v)),
-                "median": float(np.median(v)),
-                "p90": float(np.percentile(v, 90)),
-                "max": float(np.max(v)),
-            }
-            for k, v in stages.items()
-        }
+        table = {k: _stats_ms(v) for k, v in stages.items()}
+        if self.stats.imu_ms:
+            table["imu_estimate_ms"] = _stats_ms(self.stats.imu_ms)
+            table["imu_estimate_ms"]["count"] = self.stats.imu_estimates
+            table["imu_estimate_ms"]["max"] = self.stats.imu_ms_max
         return {"stages_ms": table, "per_frame": self.stats.per_frame}
+
+    # --- internals: IMU ----------------------------------------------------------------
+    def _process_imu(self, event: ImuSample) -> PoseEstimate | None:
+        start = time.perf_counter()
+        self.stats.imu += 1
+        if self.gravity_removed is None:
+            self.gravity_removed = bool(event.gravity_removed)
+        if event.t <= self._last_imu_t:
+            return None  # repeated or out of order: the smoother would drop it too
+        self._last_imu_t = event.t
+        if self._offset_tracker is not None:
+            self._offset_tracker.add_imu(event.t, event.gyro)
+        if not self.fusing:
+            self._imu_log.append(event)
+            return None
+        self._imu_queue.append(event)
+        T_wd = self.live.add(event)
+        if T_wd is None:
+            return None
+        out = PoseEstimate(
+            event.t, T_wd @ self.T_dev_from_cam, TrackingState.OK, info={"phase": "imu"}
+        )
+        ms = 1e3 * (time.perf_counter() - start)
+        self.stats.imu_estimates += 1
+        self.stats.imu_ms.append(ms)
+        self.stats.imu_ms_max = max(self.stats.imu_ms_max, ms)
+        return out
+
+    def _reset_live(self, t: float, T_world_cam: FloatArray) -> None:
+        """The live IMU-rate pose starts again from this fused frame."""
+        sm = self.smoother
+        assert sm is not None
+        state = sm.state()
+        _, v = sm.predict(t)
+        self.live.reset(
+            t,
+            T_world_cam @ self._T_cam_from_dev,
+            v,
+            state.bias_gyro,
+            state.bias_accel,
+            sm.open_sample,
+            self._imu_queue,
+        )
 
     # --- internals: warm-up ------------------------------------------------------------
     def _front_end(self, frame: RgbdFrame) -> Odometry:
@@ -342,44 +448,32 @@ class Slam:
             return False
         cfg = self.config.time_offset
         elapsed = stamp - self._frames[0].stamp
-        if cfg.mode == "fixed":
+        if self._offset_tracker is None:
             return elapsed >= self.config.init.gravity_window_s
         if elapsed >= cfg.max_wait_s:
             return True
         if elapsed < cfg.window_s or stamp - self._last_offset_try < 0.25:
             return False
         self._last_offset_try = stamp
-        stamps = np.array([r.stamp for r in self._frames])
-        R = np.array([r.estimate.T_world_from_cam[:3, :3] for r in self._frames])
-        valid = np.array([r.estimate.state in TRACKED for r in self._frames])
-        if np.std(visual_rates(stamps, R, valid)[2]) < cfg.min_rate_std:
-            return False  # not enough rotation yet
-        return self._estimate_offset().ok
+        self.time_offset = self._offset_tracker.estimate()
+        return self.time_offset.ok
 
-    def _estimate_offset(self, keep: bool = True) -> TimeOffsetEstimate:
+    def _refine_offset(self, stamp: float) -> None:
+        """Every ``refine_every_s``: the estimator's latest, applied from this frame on."""
         cfg = self.config.time_offset
-        stamps = np.array([r.stamp for r in self._frames])
-        R = np.array([r.estimate.T_world_from_cam[:3, :3] for r in self._frames])
-        valid = np.array([r.estimate.state in TRACKED for r in self._frames])
-        imu_t = np.array([s.t for s in self._imu_log])
-        gyro = np.array([s.gyro for s in self._imu_log])
-        bias = np.zeros(3)
-        still = self._still_window()
-        if still is not None:
-            bias = still
-        est = estimate_time_offset(
-            stamps,
-            R,
-            imu_t,
-            gyro,
-            valid,
-            search=(cfg.search_min_s, cfg.search_max_s),
-            step=cfg.step_s,
-            gyro_bias=bias,
-        )
-        if keep:
-            self.time_offset = est
-        return est
+        if self._offset_tracker is None or stamp - self._last_refine < cfg.refine_every_s:
+            return
+        self._last_refine = stamp
+        # More data can only help: a looser bound than the start's (a session's residuals
+        # grow with its motion, and so does the estimate's stated error).
+        est = self._offset_tracker.estimate(cfg.refine_max_sigma_s)
+        self.time_offset_refined = est
+        if not est.ok or self.offset_s is None:
+            return
+        diff = est.offset_s - self.offset_s
+        if abs(diff) > cfg.refine_threshold_s:
+            self.offset_s += float(np.clip(diff, -cfg.refine_max_step_s, cfg.refine_max_step_s))
+            self.offset_history.append((stamp, self.offset_s))
 
     def _still_window(self) -> FloatArray | None:
         """The mean gyro over the first ``gravity_window_s`` if the phone was still then."""
@@ -391,13 +485,22 @@ class Slam:
             return None
         return gyro.mean(axis=0)
 
-    def _start_fusion(self) -> None:
+    def _start_fusion(self) -> PoseEstimate | None:
+        """Initialise the smoother and replay the warm-up through it; the estimate of the
+        last frame (None when no frame can start it yet)."""
         cfg = self.config
-        if cfg.time_offset.mode == "auto":
-            est = self.time_offset or self._estimate_offset()
+        if self._offset_tracker is not None:
+            est = self.time_offset
+            if est is None or not est.ok:
+                # Waited long enough (or the stream ended): the best guess beats none, however
+                # uncertain (it is refined from here on).
+                est = self._offset_tracker.estimate(max_sigma_s=np.inf)
+            self.time_offset = est
             self.offset_s = est.offset_s if est.ok else cfg.time_offset.fixed_s
         else:
             self.offset_s = cfg.time_offset.fixed_s
+        self.offset_start_s = self.offset_s
+        self._last_refine = self._frames[-1].stamp
         d = self.offset_s
         imu_t = np.array([s.t for s in self._imu_log])
         # The first tracked frame with IMU before it starts fusion.
@@ -407,7 +510,7 @@ class Slam:
                 start = k
                 break
         if start is None:
-            return
+            return None
         frames = self._frames[start:]
         t_c = np.array([r.stamp - d for r in frames])
         T_fe = np.array([r.estimate.T_world_from_cam for r in frames])
@@ -462,6 +565,7 @@ class Slam:
             lag=cfg.smoother.lag_s,
             kernel=kernel,
         )
+        self.live = ImuPropagator(gravity_removed=bool(self.gravity_removed))
         state = self.smoother.initialise(
             t0,
             T_world_dev0,
@@ -472,12 +576,24 @@ class Slam:
         first = frames[0]
         self._add_keyframe_record(0, t0, first, state.T_world_from_dev)
         self.graph.add_keyframe(0, t0, state.T_world_from_dev)
-        self._fused.append(_Fused(t0, 0, state.T_world_from_dev @ self.T_dev_from_cam))
+        self._fused.append(_Fused(first.stamp, 0, state.T_world_from_dev @ self.T_dev_from_cam))
         # The IMU from the last sample at or before t0 on.
         k0 = max(int(np.searchsorted(imu_t, t0, side="right")) - 1, 0)
         self._imu_queue.extend(self._imu_log[k0:])
+        T0 = state.T_world_from_dev @ self.T_dev_from_cam
+        info = {
+            "phase": "fused",
+            "pose_from": "fused",
+            "front_end_state": first.estimate.state.value,
+        }
+        last = PoseEstimate(t0, T0, first.estimate.state, keyframe=True, info=info)
         for rec in frames[1:]:
-            self._fuse_frame(rec, {}, replay=True)
+            last = self._fuse_frame(rec, {}, replay=True)
+        # The warm-up's buffers are no longer needed: nothing may grow with the session.
+        self._frames = []
+        self._imu_log = []
+        self._reset_live(last.t, last.T_world_from_cam)
+        return last
 
     # --- internals: fusion -------------------------------------------------------------
     def _add_keyframe_record(self, index, t, rec: _FrameRecord, T_world_dev) -> None:
@@ -492,6 +608,13 @@ class Slam:
             )
         )
         self._kf_by_stamp[rec.stamp] = index
+        # Only keyframes a front-end reference can still point at (within the lag) are kept.
+        horizon = t - self.config.smoother.lag_s - 1.0
+        while self._kf_by_stamp:
+            oldest = next(iter(self._kf_by_stamp))
+            if self._keyframes[self._kf_by_stamp[oldest]].t >= horizon:
+                break
+            del self._kf_by_stamp[oldest]
         self.stats.keyframes += 1
 
     def _floored(self, cov: FloatArray | None) -> FloatArray | None:
@@ -550,6 +673,8 @@ class Slam:
             clock["smoother_ms"] = 1e3 * (time.perf_counter() - t_start)
             t_graph = time.perf_counter()
             self.graph.add_keyframe(index, t, state.T_world_from_dev)
+            if index - 1 in sm.window():
+                self._relative_cov[index] = sm.relative(index - 1, index)[1]
             self._flush_graph()
             clock["pose_graph_ms"] = 1e3 * (time.perf_counter() - t_graph)
             T_world_cam = state.T_world_from_dev @ self.T_dev_from_cam
@@ -564,7 +689,7 @@ class Slam:
                 state_value = "imu prediction"
             clock["smoother_ms"] = 1e3 * (time.perf_counter() - t_start)
         kf_index = self._keyframes[-1].index
-        self._fused.append(_Fused(t, kf_index, T_world_cam))
+        self._fused.append(_Fused(rec.stamp, kf_index, T_world_cam))
         info = {"phase": "fused", "pose_from": state_value, "front_end_state": est.state.value}
         out = PoseEstimate(t, T_world_cam, est.state, keyframe=is_kf, info=info)
         if not replay:
@@ -576,23 +701,46 @@ class Slam:
         return self._keyframes[index]
 
     def _flush_graph(self, final: bool = False) -> None:
-        """Odometry factors from the smoother for keyframes old enough (or all, at the end)."""
-        assert self.smoother is not None
+        """Odometry factors from the smoother for keyframes old enough (or all, at the end).
+
+        Each keyframe's smoothed pose is read once, when it becomes old enough, and the
+        factor between two keyframes is the motion between those readings: the chain of
+        factors then composes to exactly the smoothed poses. (The relative motion of both
+        from the current solution would not: the smoother moves a keyframe between two
+        readings, and those moves would add up along the chain as a random walk, 1.3x the
+        error over the 60 s room-loop.) The covariance, for loops' sake, is the smoother's
+        when keyframe ``j`` was new: near the Bayes tree's root it costs ~1 ms, 25
+        keyframes deep ~6 ms, and it is only larger (safer) for being early.
+        """
+        sm = self.smoother
+        assert sm is not None
         cfg = self.config.pose_graph
         newest = self._keyframes[-1].index
         upto = newest if final else newest - cfg.delay_keyframes
-        window = set(self.smoother.window())
+        window = set(sm.window())
         added = False
         while self._odometry_done < upto:
             i, j = self._odometry_done, self._odometry_done + 1
-            if i in window and j in window:
-                T_ij, cov = self.smoother.relative(i, j)
-            else:  # left the window already: the estimates as they were, loosely
-                a, b = self._keyframes[i], self._keyframes[j]
-                T_ij = invert_pose(a.T_world_dev_online) @ b.T_world_dev_online
+            A_i = self._smoothed_pose(i, window)
+            A_j = self._smoothed_pose(j, window)
+            T_ij = invert_pose(A_i) @ A_j
+            cov = self._relative_cov.pop(j, None)
+            if cov is None:  # not measured: loosely
                 cov = np.diag([1e-4] * 3 + [1e-3] * 3)
             self.graph.add_odometry(i, j, T_ij, cov)
             self._odometry_done = j
             added = True
         if added and (final or newest % cfg.optimise_every == 0):
             self.graph.optimise()
+
+    def _smoothed_pose(self, index: int, window: set[int]) -> FloatArray:
+        """Keyframe ``index``'s smoothed ``T_world_from_dev`` as first read (kept for the next
+        factor only)."""
+        if self._smoothed is not None and self._smoothed[0] == index:
+            return self._smoothed[1]
+        if index in window:
+            T = self.smoother.estimate(index).T_world_from_dev
+        else:
+            T = self._keyframes[index].T_world_dev_online
+        self._smoothed = (index, T)
+        return T

@@ -165,6 +165,11 @@ class VisualInertialSmoother:
         """Indices of the keyframes the smoother still holds."""
         return sorted(self._times)
 
+    @property
+    def open_sample(self) -> ImuSample | None:
+        """The latest sample: its interval is still open (it holds until the next one)."""
+        return self._pending
+
     def num_factors(self) -> int:
         """Factors the smoother holds now (flat over time, as the lag keeps it)."""
         return int(self._smoother.getFactors().nrFactors())
