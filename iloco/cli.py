@@ -332,6 +332,25 @@ def simulate_command(
     )
 
 
+def _sink_factory(viewer: str | None, publish: list[str]):
+    """What ``--viewer`` / ``--publish`` ask for, as a function giving fresh sinks (None when
+    neither is given); they come from ``iloco.sinks_factory`` where it is installed."""
+    if not viewer and not publish:
+        return None
+    try:
+        from iloco.sinks_factory import make_sinks
+    except ImportError:
+        _fail("--viewer and --publish need the viewers and publishers (iloco.sinks_factory)")
+
+    def make() -> list:
+        try:
+            return make_sinks(viewer, list(publish))
+        except (ImportError, ValueError, OSError) as err:
+            _fail(str(err))
+
+    return make
+
+
 @app.command("run")
 def run_command(
     source: str = typer.Argument(
@@ -349,6 +368,12 @@ def run_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", help="YAML overlay of the fused mode's settings."
     ),
+    viewer: str | None = typer.Option(
+        None, "--viewer", help="Stream the run to rerun: web, native or rrd:FILE (comma-separated)."
+    ),
+    publish: list[str] = typer.Option(
+        [], "--publish", help="Publish poses for other programs (foxglove, jsonl; repeatable)."
+    ),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -361,6 +386,7 @@ def run_command(
     - `iloco run sim:room-loop -o duration=20 -o timing=app --out runs/room`
     - `iloco run ~/stray/2024-05-01 --mode icp --out runs/stray`
     - `iloco run iphone-arkit-imu-44s/ --mode imu -o imu=fused`
+    - `iloco run session.mcap --viewer web --publish jsonl`
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -372,10 +398,12 @@ def run_command(
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     slam_config = _load_slam_config(config)
+    make_sinks = _sink_factory(viewer, publish)
     try:
         src = open_source(source, **_loader_options(option))
     except SourceError as err:
         _fail(str(err))
+    sinks = make_sinks() if make_sinks is not None else None
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
@@ -391,7 +419,7 @@ def run_command(
             progress.update(task, t=f"{t - first[0]:.1f} s")
 
         try:
-            result = run_source(src, mode, out, progress=update, config=slam_config)
+            result = run_source(src, mode, out, progress=update, config=slam_config, sinks=sinks)
         except (SourceError, ValueError) as err:
             _fail(str(err))
     states = result.summary["tracking_states"]
@@ -530,6 +558,14 @@ def serve_command(
     video_port: int = typer.Option(25005, "--video-port", help="Video + depth port of the app."),
     imu_port: int = typer.Option(13005, "--imu-port", help="IMU port of the app."),
     out: Path = typer.Option(Path("sessions"), "--out", help="Folder for session recordings."),
+    mode: str = typer.Option(
+        "fused",
+        "--mode",
+        help="SLAM run live on each session: fused, vo, icp, imu; or record (recording only).",
+    ),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="YAML overlay of the fused mode's settings."
+    ),
     allow: str | None = typer.Option(
         None, "--allow", help="Accept only these phone addresses (comma-separated)."
     ),
@@ -540,25 +576,39 @@ def serve_command(
         500.0, "--min-free-mb", help="Stop recording (and keep serving) below this free disk."
     ),
     status_interval: float = typer.Option(
-        5.0, "--status-interval", help="Seconds between status lines."
+        5.0, "--status-interval", help="Seconds between status lines (when not a terminal)."
+    ),
+    viewer: str | None = typer.Option(
+        None, "--viewer", help="Stream each session to rerun: web, native or rrd:FILE."
+    ),
+    publish: list[str] = typer.Option(
+        [], "--publish", help="Publish poses for other programs (foxglove, jsonl; repeatable)."
     ),
 ) -> None:
-    """Receive the iLoco app's streams and record each session.
+    """Receive the iLoco app's streams, run the SLAM on them live, and record each session.
 
     Prints this computer's LAN addresses to type into the app. Each session is recorded to
-    `OUT/session-YYYYmmdd-HHMMSS-N/session.mcap` as it arrives. Stop with Ctrl-C.
+    `OUT/session-YYYYmmdd-HHMMSS-N/session.mcap` as it arrives, while the SLAM (`--mode`,
+    fused by default) runs on it in real time with a live status (rates, tracking,
+    keyframes, loops, latency, drops). When processing falls behind, colour frames are
+    dropped (never IMU, never the recording). When the phone leaves or on Ctrl-C, the
+    session ends: the recording is closed and the outputs of `iloco run` (trajectory.tum,
+    run.json, ...) are written into its folder.
 
     **Examples**
 
     - `iloco serve`
     - `iloco serve --out runs --allow 192.168.1.23`
     - `iloco serve --host 127.0.0.1 --video-port 35005 --imu-port 33005`
+    - `iloco serve --mode record` (record only, no SLAM)
+    - `iloco serve --viewer web --publish foxglove`
     """
     import logging
 
     from rich.logging import RichHandler
 
-    from iloco.phone.server import ServerConfig, serve
+    from iloco.phone.server import ServerConfig, print_connect_help, serve
+    from iloco.run import FRONT_ENDS
 
     logging.basicConfig(
         level=logging.INFO, format="%(message)s", handlers=[RichHandler(console=err_console)]
@@ -566,7 +616,11 @@ def serve_command(
     allowed = frozenset(a.strip() for a in allow.split(",") if a.strip()) if allow else None
     if idle_timeout <= 0 or min_free_mb < 0 or status_interval <= 0:
         _fail("--idle-timeout and --status-interval must be > 0, --min-free-mb >= 0")
-    config = ServerConfig(
+    if mode != "record" and mode not in FRONT_ENDS:
+        _fail(f"--mode must be record or one of {', '.join(FRONT_ENDS)}, not {mode!r}")
+    slam_config = _load_slam_config(config)
+    make_sinks = _sink_factory(viewer, publish)
+    server_config = ServerConfig(
         host=host,
         video_port=video_port,
         imu_port=imu_port,
@@ -576,10 +630,43 @@ def serve_command(
         min_free_bytes=int(min_free_mb * 1e6),
         status_interval=status_interval,
     )
+    if mode == "record":
+        try:
+            serve(server_config, console.print)
+        except OSError as err:
+            _fail(f"cannot listen on {host}:{video_port}/{imu_port}: {err}")
+        return
+    from iloco.realtime.runner import LiveRunner, stop_on_ctrl_c
+    from iloco.realtime.status import LiveStatus
+
+    def sinks_for(live) -> list:
+        status = LiveStatus(live.name, live, console, console.print, status_interval)
+        return [status, *(make_sinks() if make_sinks is not None else [])]
+
+    def ended(result) -> None:
+        live = result.live
+        where = result.out_dir if result.run is not None else f"nowhere ({result.error})"
+        console.print(
+            f"{result.name} ended: {live['frames_in']} pictures, {live['imu_in']} IMU samples, "
+            f"{live['frames_dropped']} colour frames dropped "
+            f"({live['frames_dropped_percent']:.0f} %); outputs: {where}"
+        )
+
+    print_connect_help(server_config, console.print)
     try:
-        serve(config, console.print)
+        runner = LiveRunner(server_config, mode, slam_config, make_sinks=sinks_for)
+        runner.start()
     except OSError as err:
         _fail(f"cannot listen on {host}:{video_port}/{imu_port}: {err}")
+    console.print(f"running the {mode} SLAM live on each session; Ctrl-C stops")
+    try:
+        with stop_on_ctrl_c(runner, console.print):
+            runner.run(on_result=ended)
+    except KeyboardInterrupt:
+        console.print("aborted")
+    finally:
+        runner.stop()
+    console.print("stopped")
 
 
 @phone_app.command("replay")
@@ -628,38 +715,85 @@ def phone_replay_command(
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),
-    duration: float = typer.Option(10.0, "--duration", help="Seconds of simulated session."),
+    duration: float = typer.Option(30.0, "--duration", help="Seconds of simulated session."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated session."),
+    mode: str = typer.Option("fused", "--mode", help="The SLAM run live: fused, vo, icp, imu."),
+    speed: float = typer.Option(
+        1.0, "--speed", help="The emulated phone's pace: 1 as the app streams, 2 twice as fast."
+    ),
+    viewer: str | None = typer.Option(
+        None, "--viewer", help="Stream the demo to rerun: web, native or rrd:FILE."
+    ),
+    publish: list[str] = typer.Option(
+        [], "--publish", help="Publish poses for other programs (foxglove, jsonl; repeatable)."
+    ),
 ) -> None:
-    """The built-in default job: the whole phone path, with no phone and no download.
+    """The built-in default job: the whole live phone path, with no phone and no download.
 
-    A simulated LiDAR-iPhone session is streamed over loopback TCP exactly as the iLoco app
-    streams it, recorded by the stream server, tracked with RGB-D visual odometry, and
-    scored against the simulator's ground truth.
+    A simulated LiDAR-iPhone session (rendered once, then cached) is streamed over loopback
+    TCP exactly as the iLoco app streams it, into the live stream server that `iloco serve`
+    runs: it is recorded as it arrives while the full SLAM runs on it in real time, with the
+    live status on screen. At the end, the session's outputs are scored against the
+    simulator's ground truth.
 
     **Examples**
 
     - `iloco demo`
-    - `iloco demo --out /tmp/demo --duration 30 --seed 3`
+    - `iloco demo --out /tmp/demo --duration 60 --seed 3`
+    - `iloco demo --viewer web`
     """
     from iloco.demo import run_demo
     from iloco.eval.table import print_evaluation
+    from iloco.run import FRONT_ENDS
 
+    if mode not in FRONT_ENDS:
+        _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
+    if duration <= 0 or speed <= 0:
+        _fail("--duration and --speed must be > 0")
+    make_sinks = _sink_factory(viewer, publish)
     console.print(
-        "[bold]iloco demo[/]: simulated phone -> loopback TCP -> stream server -> recording -> "
-        "visual odometry -> accuracy. (Visual-inertial fusion and live SLAM are still to come.)"
+        "[bold]iloco demo[/]: simulated phone -> loopback TCP -> stream server (recording) -> "
+        f"live {mode} SLAM -> accuracy against the ground truth"
     )
-    result = run_demo(out, duration, seed, say=console.print)
-    states = result.run_summary["tracking_states"]
+    try:
+        result = run_demo(
+            out,
+            duration,
+            seed,
+            say=console.print,
+            console=console,
+            mode=mode,
+            speed=speed,
+            sinks=make_sinks,
+        )
+    except (ValueError, RuntimeError, OSError) as err:
+        _fail(str(err))
+    summary = result.run_summary
+    states = summary["tracking_states"]
+    latency = (summary.get("latency_ms") or {}).get("frame")
     console.print(
-        f"    tracking: {states}; {result.run_summary['real_time_factor']:.1f}x real time"
+        f"    tracking: {states}"
+        + (
+            f"; frame latency p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f} ms"
+            if latency
+            else ""
+        )
     )
     if result.evaluation is not None:
         print_evaluation(result.evaluation, console)
+        ate = result.evaluation.as_dict()["ate"]
+        console.print(
+            f"[bold]accuracy[/]: ATE RMSE {ate['rmse']:.3f} m over "
+            f"{result.evaluation.reference.path_length:.1f} m of walk"
+        )
+    assert result.session is not None
+    folder = result.session.out_dir
     console.print(
-        f"outputs in {result.out_dir}/: simulated.mcap, sessions/ (what the server recorded), "
-        "run/ (trajectory.tum, reference.tum, metrics.json, eval.png)"
+        f"outputs in {folder}/: session.mcap (the recording), trajectory.tum, "
+        "trajectory_online.tum, reference.tum, metrics.json, eval.png, run.json"
     )
+    if any(c.name == "report" for c in app.registered_commands):
+        console.print(f"report: `iloco report {folder}`")
 
 
 @app.command("report")

@@ -1,30 +1,42 @@
-"""The built-in default job of ``iloco demo``: the whole phone path, with no phone.
+"""The built-in default job of ``iloco demo``: the whole live phone path, with no phone.
 
-1. The simulator records a room-loop session (colour, LiDAR depth, IMU, ground truth).
-2. The phone emulator streams it over loopback TCP, byte for byte as the iLoco app would,
-   into the stream server, which decodes and records it as it arrives.
-3. RGB-D visual odometry runs on what the server recorded, and its trajectory is scored
-   against the simulator's ground truth, as ``iloco eval`` scores any trajectory.
+1. The simulator renders a room-loop session (colour, LiDAR depth, IMU, ground truth), once:
+   it is cached (:mod:`iloco.sources.sim`), so the next demo starts at once.
+2. The phone emulator streams it over loopback TCP, byte for byte as the iLoco app would and
+   at the app's pace, into the live stream server (what ``iloco serve`` runs): the server
+   records it as it arrives and the full SLAM (``--mode fused``) runs on it live, with the
+   live status on screen and colour frames dropped while the SLAM is behind.
+3. When the stream ends, the session's outputs (those of ``iloco run``) are written beside its
+   recording and scored against the simulator's ground truth.
 
-The fusion and live-SLAM issues turn step 3 into the live visual-inertial SLAM.
+Render cost: the demo renders 640x360 with one exposure sample per picture
+(``blur_samples=1``: no motion blur) instead of the simulator's up to four, about 10 % less
+CPU (54 s for 30 s of session on this machine) for the same accuracy (ATE 7.0 mm instead of
+6.1 mm offline on 12 s); 480x270 would cost 35 s but tracks worse (10 mm). See
+docs/live.md for the figures.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from iloco.eval import Evaluation
-from iloco.phone.emulator import PhoneEmulator, source_events
-from iloco.phone.server import ServerConfig, ServerThread
+from iloco.phone.emulator import PhoneEmulator, ReplayStats, source_events
+from iloco.phone.server import ServerConfig
+from iloco.realtime.runner import LiveResult, LiveRunner
+from iloco.realtime.status import LiveStatus
 from iloco.recording import SessionReader
-from iloco.run import run_source
-from iloco.sim.session import SimOptions, write_session
+from iloco.sinks import Sink
 
-#: Picture size the emulator streams in the demo: the app's 1920x1080 costs too much time to
-#: encode on a small machine for a first try; `iloco phone replay` streams it full size.
+#: What the demo simulates: a room loop of ``duration`` seconds, rendered cheaply (above).
+DEMO_SIM_OPTIONS = {"blur_samples": 1}
+#: Picture size the emulator streams: the rendered size (the app's 1920x1080 costs too much
+#: to encode live on a small machine; `iloco phone replay` and bench_latency stream it).
 DEMO_RESOLUTION = (640, 360)
 
 
@@ -35,58 +47,120 @@ class DemoResult:
     recorded: dict
     evaluation: Evaluation | None
     run_summary: dict
+    session: LiveResult | None = None
+
+
+def simulated_session(
+    duration: float, seed: int, say: Callable[[str], None], sim_options: dict | None = None
+) -> SessionReader:
+    """The demo's simulated session, from the cache (rendered the first time)."""
+    from iloco.sim.session import SimOptions
+    from iloco.sources.sim import open_simulated
+
+    options = {"duration": duration, "seed": seed, **(sim_options or DEMO_SIM_OPTIONS)}
+    SimOptions(**options)  # a bad option fails before any rendering
+    say(f"    (rendered once, ~{2 * duration:.0f} s of CPU on a small machine, then cached)")
+    start = time.perf_counter()
+    reader = open_simulated("room-loop", **options)
+    took = time.perf_counter() - start
+    if took > 1.0:
+        say(f"    rendered in {took:.0f} s (cached for the next demo: {reader.path})")
+    else:
+        say(f"    from the cache: {reader.path}")
+    return reader
 
 
 def run_demo(
     out_dir: str | Path = "iloco-demo",
-    duration: float = 10.0,
+    duration: float = 30.0,
     seed: int = 0,
     say: Callable[[str], None] = print,
+    console=None,
+    mode: str = "fused",
+    speed: float = 1.0,
+    sinks: Callable[[], list[Sink]] | None = None,
+    sim_options: dict | None = None,
+    resolution: tuple[int, int] = DEMO_RESOLUTION,
 ) -> DemoResult:
+    """Simulate (or take from the cache), stream live into the SLAM, score; see the module.
+
+    ``console``: a rich console for the live status (plain lines through ``say`` when it is
+    not a terminal); ``speed``: the emulator's pace (1: the app's); ``sinks()``: viewers or
+    publishers to add; ``sim_options``, ``resolution``: other simulator settings
+    (:class:`iloco.sim.session.SimOptions` fields) and streamed picture size.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    simulated = out / "simulated.mcap"
-    say(f"1/3 simulating {duration:g} s of room-loop (seed {seed}) -> {simulated}")
-    write_session(SimOptions(duration=duration, seed=seed), simulated)
-    truth = SessionReader(simulated)
+    say(f"1/3 a simulated {duration:g} s room-loop session (seed {seed})")
+    truth = simulated_session(duration, seed, say, sim_options)
 
-    say("2/3 streaming it over loopback TCP as the iLoco app would, into `iloco serve`")
+    say(
+        f"2/3 streaming it over loopback TCP as the iLoco app would, into the live server, "
+        f"with the {mode} SLAM running on it live"
+    )
     logging.getLogger("iloco.phone").setLevel(logging.WARNING)
     config = ServerConfig(
         host="127.0.0.1",
         video_port=0,
         imu_port=0,
         out=out / "sessions",
-        idle_timeout=1.0,
+        idle_timeout=5.0,
         min_free_bytes=0,
         status_interval=3600.0,
     )
-    server = ServerThread(config).start()
-    try:
+
+    def make_sinks(live) -> list[Sink]:
+        status = LiveStatus(live.name.split("(")[-1].rstrip(")"), live, console, say)
+        return [status, *(sinks() if sinks is not None else [])]
+
+    runner = LiveRunner(config, mode, make_sinks=make_sinks, reference=truth.reference())
+    sent = ReplayStats()
+    errors: list[BaseException] = []
+
+    def stream() -> None:
         emulator = PhoneEmulator(
             "127.0.0.1",
-            server.server.video_port,
-            server.server.imu_port,
-            speed=0.0,
-            resolution=DEMO_RESOLUTION,
+            runner.video_port,
+            runner.imu_port,
+            speed=speed,
+            resolution=resolution,
         )
-        stats = emulator.run(source_events(truth))
-        records = server.wait_finished(1, timeout=60.0)
-    finally:
-        server.stop()
-    record = records[0]
-    recorded = SessionReader(record.path)
-    counts = recorded.topics()
-    sent = {"pictures": stats.frames, "imu": stats.imu, "nal_units": stats.nal_units}
+        try:
+            emulator.run(source_events(truth))
+        except BaseException as err:  # reported below, on the main thread
+            errors.append(err)
+        sent.__dict__.update(emulator.stats.__dict__)
+
+    with runner:
+        phone = threading.Thread(target=stream, name="iloco-demo-phone", daemon=True)
+        phone.start()
+        results = runner.run(sessions=1, timeout=60.0)
+        phone.join(60)
+    if errors:
+        raise errors[0]
+    if not results:
+        raise RuntimeError("the emulated phone never reached the live server")
+    session = results[0]
+    counts = SessionReader(session.recording).topics() if session.recording else {}
+    sent_counts = {"pictures": sent.frames, "imu": sent.imu, "nal_units": sent.nal_units}
     received = {
         "pictures": counts.get("/camera/h264", 0),
         "imu": counts.get("/imu/device_motion", 0),
     }
+    live = session.live
     say(
-        f"    sent {sent['pictures']} pictures and {sent['imu']} IMU samples; the server "
-        f"recorded {received['pictures']} and {received['imu']} to {record.path}"
+        f"    sent {sent_counts['pictures']} pictures and {sent_counts['imu']} IMU samples; the "
+        f"server recorded {received['pictures']} and {received['imu']} to {session.recording}"
     )
-
-    say("3/3 RGB-D visual odometry on the recorded session, scored against the ground truth")
-    result = run_source(recorded, "vo", out / "run", reference=truth.reference())
-    return DemoResult(out, sent, received, result.evaluation, result.summary)
+    say(
+        f"    the live SLAM took {live['frames_in'] - live['frames_dropped']} of "
+        f"{live['frames_in']} frames ({live['frames_dropped_percent']:.0f} % dropped while "
+        f"it was behind) and all {live['imu_in']} IMU samples"
+    )
+    if session.error is not None:
+        raise RuntimeError(f"the live session gave no outputs: {session.error}")
+    assert session.run is not None
+    say(f"3/3 outputs written to {session.out_dir}, scored against the simulator's ground truth")
+    return DemoResult(
+        out, sent_counts, received, session.run.evaluation, session.run.summary, session
+    )

@@ -6,6 +6,9 @@ reference, ``reference.tum``, ``metrics.json`` (the JSON of ``iloco eval``) and 
 The ``fused`` mode (:class:`iloco.slam.Slam`: visual front end + IMU in GTSAM) writes its
 final (pose-graph) trajectory as ``trajectory.tum`` and also ``trajectory_online.tum`` (what
 it emitted causally), ``timings.json`` (per frame and per stage) and ``config.yaml``.
+
+:class:`SlamLoop` is the loop itself, shared with the live path (``iloco serve``,
+:func:`iloco.live`), which writes the same files into each session's folder.
 """
 
 from __future__ import annotations
@@ -22,9 +25,10 @@ import numpy as np
 
 from iloco.eval import Evaluation, evaluate
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.sinks import Finished, Sink, SinkGroup, Update
 from iloco.sources.base import Source
 from iloco.trajectory_io import write_kitti, write_tum
-from iloco.types import ImuSample, RgbdFrame, Trajectory
+from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
 #: mode -> (module, class) of its front end, imported only when used.
 FRONT_ENDS: dict[str, tuple[str, str]] = {
@@ -65,6 +69,151 @@ class RunResult:
     summary: dict
 
 
+def _percentiles_ms(values: list[float]) -> dict | None:
+    """p50/p95/p99 and max of durations in seconds, in ms; None when there are none."""
+    if not values:
+        return None
+    a = np.asarray(values) * 1e3
+    return {
+        "count": int(a.size),
+        "p50": float(np.percentile(a, 50)),
+        "p95": float(np.percentile(a, 95)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
+
+
+class SlamLoop:
+    """One estimator driven over events, every step handed to the sinks.
+
+    ``iloco run`` (every event of a source, as fast as it goes) and ``iloco serve`` /
+    :func:`iloco.live` (a live session, with back-pressure upstream) share it, so that both
+    count, report and write their outputs the same way (:meth:`finish`).
+    """
+
+    def __init__(self, odometry: Odometry, mode: str, sinks: list[Sink] | None = None) -> None:
+        self.odometry = odometry
+        self.mode = mode
+        self.sinks = sinks if isinstance(sinks, SinkGroup) else SinkGroup(sinks)
+        self.counts: Counter[str] = Counter()
+        self.states: Counter[str] = Counter()
+        self.per_event: list[float] = []
+        self.lost_times: list[float] = []
+        #: Arrival of an event to its estimate (s), for frames and for IMU samples; and
+        #: arrival of a frame to the start of its processing (transport, decoding, queue).
+        self.latency: dict[str, list[float]] = {"frame": [], "imu": [], "frame_wait": []}
+        self.keyframes = 0
+        #: Estimates per ``info["phase"]`` (the fused mode's warmup, fused, imu) and the
+        #: time (s after the first event) of each phase's first estimate.
+        self.phases: Counter[str] = Counter()
+        self.phase_start: dict[str, float] = {}
+        self._t_first: float | None = None
+        self.last: PoseEstimate | None = None
+        self.started = time.perf_counter()
+
+    def step(self, event: Event, arrival: float | None = None) -> PoseEstimate | None:
+        """Process one event; ``arrival``: when it came in (``time.perf_counter()``)."""
+        frame = isinstance(event, RgbdFrame)
+        self.counts["frames" if frame else "imu"] += 1
+        if self._t_first is None:
+            self._t_first = event.t
+        t0 = time.perf_counter()
+        if frame and arrival is not None:
+            self.latency["frame_wait"].append(t0 - arrival)
+        estimate: PoseEstimate | None = self.odometry.process(event)
+        done = time.perf_counter()
+        if frame or self.mode == "imu" and isinstance(event, ImuSample):
+            self.per_event.append(done - t0)
+        latency = None
+        if estimate is not None:
+            self.last = estimate
+            phase = estimate.info.get("phase")
+            if phase is not None:
+                self.phases[str(phase)] += 1
+                self.phase_start.setdefault(str(phase), estimate.t - self._t_first)
+            # Tracking states count what was tracked: frames (IMU samples in the imu mode),
+            # not the fused mode's IMU-rate predictions between them.
+            if frame or self.mode == "imu":
+                self.states[estimate.state.value] += 1
+                self.keyframes += bool(estimate.keyframe)
+                if estimate.state == TrackingState.LOST:
+                    self.lost_times.append(estimate.t)
+            if arrival is not None:
+                latency = done - arrival
+                self.latency["frame" if frame else "imu"].append(latency)
+        if self.sinks.sinks:
+            self.sinks.update(Update(event, estimate, self.odometry, latency))
+        return estimate
+
+    def finish(
+        self,
+        out_dir: str | Path,
+        source_name: str,
+        metadata: dict,
+        reference: Trajectory | None = None,
+        extra: dict | None = None,
+    ) -> RunResult:
+        """Write every output file of ``iloco run`` into ``out_dir`` and end the sinks.
+
+        ``extra`` goes into ``run.json`` (a live session's drops and rates).
+        """
+        wall = time.perf_counter() - self.started
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        odometry, mode = self.odometry, self.mode
+        trajectory = odometry.trajectory()
+        if len(trajectory) == 0:
+            raise ValueError(f"the {mode} front end produced no pose from {source_name}")
+        write_tum(
+            out / "trajectory.tum", trajectory, header=f"iloco run --mode {mode}: camera poses"
+        )
+        write_kitti(out / "trajectory.kitti", trajectory)
+        fused = _write_fused_outputs(odometry, out)
+        duration = float(trajectory.timestamps[-1] - trajectory.timestamps[0])
+        per_event = self.per_event
+        summary = {
+            "mode": mode,
+            "source": source_name,
+            "source_metadata": metadata,
+            "events": dict(self.counts),
+            "estimates": len(trajectory),
+            "tracking_states": dict(self.states),
+            "lost_at": self.lost_times[:1000],
+            "wall_s": wall,
+            "real_time_factor": duration / wall if wall > 0 else None,
+            "per_event_ms": {
+                "median": float(np.median(per_event) * 1e3) if per_event else None,
+                "p90": float(np.percentile(per_event, 90) * 1e3) if per_event else None,
+            },
+        }
+        if self.phases:
+            summary["phases"] = {"estimates": dict(self.phases), "first_at_s": self.phase_start}
+        latency = {k: _percentiles_ms(v) for k, v in self.latency.items() if v}
+        if latency:
+            summary["latency_ms"] = latency
+        summary.update(fused)
+        summary.update(extra or {})
+        evaluation = None
+        if reference is not None:
+            write_tum(out / "reference.tum", reference, header="reference camera poses")
+            try:
+                evaluation = evaluate(reference, trajectory, up=up_axis(metadata))
+            except ValueError as err:
+                summary["evaluation_error"] = str(err)
+            else:
+                metrics = json.dumps(evaluation.as_dict(), indent=2) + "\n"
+                (out / "metrics.json").write_text(metrics)
+                from iloco.eval.plot import plot_evaluation
+
+                plot_evaluation(
+                    evaluation, out / "eval.png", up=up_axis(metadata), labels=("reference", mode)
+                )
+        (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        online = odometry.online_trajectory() if hasattr(odometry, "online_trajectory") else None
+        self.sinks.finish(Finished(online, trajectory, reference, summary))
+        return RunResult(out, trajectory, evaluation, summary)
+
+
 def run_source(
     source: Source,
     mode: str,
@@ -73,77 +222,23 @@ def run_source(
     progress: Callable[[float], None] | None = None,
     reference: Trajectory | None = None,
     config=None,
+    sinks: list[Sink] | None = None,
 ) -> RunResult:
     """Run ``mode``'s front end over every event of ``source``; write the outputs.
 
     ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
-    ``config``: the fused mode's :class:`iloco.config.SlamConfig`.
+    ``config``: the fused mode's :class:`iloco.config.SlamConfig`; ``sinks`` watch every step
+    (viewers, publishers). Offline, nothing is dropped: every event is processed in turn.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     odometry = front_end or make_front_end(mode, source.metadata, config)
-    states: Counter[str] = Counter()
-    counts: Counter[str] = Counter()
-    per_event: list[float] = []
-    lost_times: list[float] = []
-    start = time.perf_counter()
+    loop = SlamLoop(odometry, mode, sinks)
     for event in source.events():
-        counts["frames" if isinstance(event, RgbdFrame) else "imu"] += 1
-        t0 = time.perf_counter()
-        estimate: PoseEstimate | None = odometry.process(event)
-        if isinstance(event, RgbdFrame) or mode == "imu" and isinstance(event, ImuSample):
-            per_event.append(time.perf_counter() - t0)
-        if estimate is not None:
-            states[estimate.state.value] += 1
-            if estimate.state == TrackingState.LOST:
-                lost_times.append(estimate.t)
+        loop.step(event)
         if progress is not None:
             progress(event.t)
-    wall = time.perf_counter() - start
-    trajectory = odometry.trajectory()
-    if len(trajectory) == 0:
-        raise ValueError(f"the {mode} front end produced no pose from {source.name}")
-    write_tum(out / "trajectory.tum", trajectory, header=f"iloco run --mode {mode}: camera poses")
-    write_kitti(out / "trajectory.kitti", trajectory)
-    extra = _write_fused_outputs(odometry, out)
-    duration = float(trajectory.timestamps[-1] - trajectory.timestamps[0])
-    summary = {
-        "mode": mode,
-        "source": source.name,
-        "source_metadata": source.metadata,
-        "events": dict(counts),
-        "estimates": len(trajectory),
-        "tracking_states": dict(states),
-        "lost_at": lost_times[:1000],
-        "wall_s": wall,
-        "real_time_factor": duration / wall if wall > 0 else None,
-        "per_event_ms": {
-            "median": float(np.median(per_event) * 1e3) if per_event else None,
-            "p90": float(np.percentile(per_event, 90) * 1e3) if per_event else None,
-        },
-    }
-    summary.update(extra)
-    evaluation = None
     if reference is None:
         reference = source.reference()
-    if reference is not None:
-        write_tum(out / "reference.tum", reference, header="reference camera poses")
-        try:
-            evaluation = evaluate(reference, trajectory, up=up_axis(source.metadata))
-        except ValueError as err:
-            summary["evaluation_error"] = str(err)
-        else:
-            (out / "metrics.json").write_text(json.dumps(evaluation.as_dict(), indent=2) + "\n")
-            from iloco.eval.plot import plot_evaluation
-
-            plot_evaluation(
-                evaluation,
-                out / "eval.png",
-                up=up_axis(source.metadata),
-                labels=("reference", mode),
-            )
-    (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    return RunResult(out, trajectory, evaluation, summary)
+    return loop.finish(out_dir, source.name, source.metadata, reference)
 
 
 def _write_fused_outputs(odometry: Odometry, out: Path) -> dict:

@@ -96,16 +96,21 @@ def test_eval_refuses_an_unknown_alignment(tmp_path):
     assert result.exit_code == 2 and "se3, sim3, none" in result.output
 
 
-def test_demo_runs_the_phone_path_and_scores_it(tmp_path):
+def test_demo_runs_the_live_phone_path_and_scores_it(tmp_path, monkeypatch):
+    """`iloco demo`, shortened: render (into an empty cache), stream live, SLAM, score."""
+    monkeypatch.setenv("ILOCO_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "demo"
-    result = runner.invoke(app, ["demo", "--out", str(out), "--duration", "3"], terminal_width=150)
+    result = runner.invoke(app, ["demo", "--out", str(out), "--duration", "6"], terminal_width=150)
     assert result.exit_code == 0, result.output
-    assert "loopback TCP" in result.output  # it says plainly what it does
+    text = " ".join(result.output.split())
+    assert "loopback TCP" in text and "live fused SLAM" in text  # it says plainly what it does
     # Every picture and IMU sample the emulator sent reached the server's recording.
-    assert "sent 90 pictures and 300 IMU samples; the server recorded 90 and 300" in (
-        " ".join(result.output.split())
-    )
-    assert len(list((out / "sessions").glob("session-*/session.mcap"))) == 1
-    metrics = json.loads((out / "run" / "metrics.json").read_text())
-    assert metrics["matched"] >= 85
-    assert metrics["ate"]["rmse"] < 0.05  # 3 s of visual odometry in a textured room
+    assert "sent 180 pictures and 600 IMU samples; the server recorded 180 and 600" in text
+    assert "all 600 IMU samples" in text  # the SLAM saw every IMU sample (frames may drop)
+    assert "tracking ok" in text  # the live status, as plain lines (not a terminal)
+    (folder,) = (out / "sessions").glob("session-*")
+    assert (folder / "session.mcap").exists() and (folder / "trajectory.tum").exists()
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["matched"] >= 40
+    assert metrics["ate"]["rmse"] < 0.05  # 6 s in a textured room
+    assert "outputs in" in text and "ATE RMSE" in text  # where they are, and the accuracy

@@ -193,23 +193,29 @@ class PhoneEmulator:
     def _send_frame(
         self, sock: socket.socket, encoder: H264Encoder, fmt: AppFormat, frame: RgbdFrame
     ) -> None:
-        assert frame.colour is not None
-        colour = resize_bilinear(frame.colour, *fmt.video)
-        dw, dh = fmt.depth
-        if frame.depth is not None:
-            depth = resize_nearest(frame.depth, dw, dh).astype("<f2")
-        else:
-            depth = np.full((dh, dw), np.nan, dtype="<f2")
-        k = frame.intrinsics.scaled(*fmt.reference)
-        intrinsics = (k.fx, k.fy, k.cx, k.cy)
-        depth_bytes = depth.tobytes()
-        units = split_nal_units(encoder.encode(colour))
-        # The app sends one picture's NAL units back to back, so send them in one write.
-        packets = b"".join(encode_video_packet(frame.t, u, depth_bytes, intrinsics) for u in units)
+        packets, units = frame_packets(frame, encoder, fmt)
         sock.sendall(packets)
         self.stats.frames += 1
-        self.stats.nal_units += len(units)
+        self.stats.nal_units += units
         self.stats.bytes += len(packets)
+
+
+def frame_packets(frame: RgbdFrame, encoder: H264Encoder, fmt: AppFormat) -> tuple[bytes, int]:
+    """One picture as the app sends it: its video packets (one per NAL unit, back to back,
+    as one write) and how many NAL units they hold. Also what a benchmark encodes ahead."""
+    assert frame.colour is not None
+    colour = resize_bilinear(frame.colour, *fmt.video)
+    dw, dh = fmt.depth
+    if frame.depth is not None:
+        depth = resize_nearest(frame.depth, dw, dh).astype("<f2")
+    else:
+        depth = np.full((dh, dw), np.nan, dtype="<f2")
+    k = frame.intrinsics.scaled(*fmt.reference)
+    intrinsics = (k.fx, k.fy, k.cx, k.cy)
+    depth_bytes = depth.tobytes()
+    units = split_nal_units(encoder.encode(colour))
+    packets = b"".join(encode_video_packet(frame.t, u, depth_bytes, intrinsics) for u in units)
+    return packets, len(units)
 
 
 def open_source(spec: str, **options):

@@ -50,6 +50,8 @@ class ServerConfig:
     reorder_window: float = 0.25
     #: Build a live source for each session (needs a consumer, see ``on_session``).
     live: bool = False
+    #: Colour frames that may wait for a slow consumer; more are dropped, oldest first.
+    live_max_frames: int = 1
     read_limit: int = 1 << 20
 
 
@@ -109,7 +111,10 @@ class _Connection(asyncio.Protocol):
         self._skipped = self.framer.skipped
         try:
             if self.kind == "video":
+                live = session.live
                 for p in packets:
+                    if live is not None:
+                        live.arrived(p.t)  # latency is measured from the first packet
                     session.video_packet(p)
                 self._arm_timer()
             else:
@@ -290,10 +295,17 @@ class PhoneServer:
             path = folder / "session.mcap"
         live = None
         if cfg.live:
-            live = LiveSession(f"live phone {address} ({name})", {}, cfg.reorder_window)
+            live = LiveSession(
+                f"live phone {address} ({name})",
+                {},
+                cfg.reorder_window,
+                max_frames=cfg.live_max_frames,
+            )
         session = PhoneSession(name, address, path, live, cfg.min_free_bytes)
         if live is not None:
             live.update_metadata(**session.metadata)
+            live.recording = path
+            live.stats = session.stats
         self.current = session
         self._session_start = time.monotonic()
         self._session_streams = set()
@@ -324,6 +336,10 @@ class PhoneServer:
             self._connections.remove(c)
         loop = asyncio.get_running_loop()
         await loop.run_in_executor(None, session.close)
+        if session.live is not None and session.live.dropped_frames:
+            session.stats.drops["live: colour frames dropped (processing behind)"] = (
+                session.live.dropped_frames
+            )
         recorder = session.recorder
         record = SessionRecord(
             name=session.name,
@@ -416,8 +432,8 @@ class ServerThread:
         self.stop()
 
 
-def serve(config: ServerConfig, print_line: Callable[[str], None] = print) -> None:
-    """``iloco serve``: print where to connect, then serve until interrupted (Ctrl-C)."""
+def print_connect_help(config: ServerConfig, print_line: Callable[[str], None] = print) -> None:
+    """Where the app should connect, and the warning every user must see."""
     from iloco.phone.lan import lan_addresses
 
     addresses = lan_addresses()
@@ -437,6 +453,12 @@ def serve(config: ServerConfig, print_line: Callable[[str], None] = print) -> No
             else "; use --allow PHONE_IP to restrict it."
         )
     )
+
+
+def serve(config: ServerConfig, print_line: Callable[[str], None] = print) -> None:
+    """``iloco serve --mode record``: print where to connect, then record sessions until
+    interrupted (Ctrl-C); :mod:`iloco.realtime.runner` serves with the SLAM running."""
+    print_connect_help(config, print_line)
 
     async def main() -> None:
         server = PhoneServer(config)

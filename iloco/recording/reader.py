@@ -160,6 +160,9 @@ class SessionReader:
         colour_k = _Calibrations()
         depth_k = _Calibrations()
         latest = -np.inf
+        # Pairing waits on the image topics' own progress: a recording may hold IMU messages
+        # well ahead of the pictures of the same time (a busy server records pictures late).
+        latest_image = -np.inf
 
         def ready(p: _PendingFrame) -> bool:
             have = {
@@ -198,6 +201,7 @@ class SessionReader:
                     (msg["t"], next(order), ImuSample(msg["t"], msg["rotation_rate"], accel, True)),
                 )
             elif m.topic in (s.TOPIC_VIDEO, s.TOPIC_DEPTH, s.TOPIC_CONFIDENCE):
+                latest_image = max(latest_image, m.t)
                 key = s.to_ns(s.stamp_seconds(msg.timestamp))
                 p = pending.setdefault(key, _PendingFrame(key * 1e-9))
                 if m.topic == s.TOPIC_VIDEO:
@@ -214,7 +218,9 @@ class SessionReader:
                     p.confidence = s.decode_image(msg)
                 for k in [k for k, q in pending.items() if ready(q)]:
                     emit(k)
-            for k in [k for k, q in pending.items() if q.t < latest - PAIRING_WINDOW]:
+            # (and never later than the reordering below, which keeps the events in order)
+            due = max(latest_image - PAIRING_WINDOW, latest - REORDER_WINDOW)
+            for k in [k for k, q in pending.items() if q.t < due]:
                 emit(k)
             while heap and heap[0][0] < latest - REORDER_WINDOW:
                 yield heapq.heappop(heap)[2]

@@ -28,7 +28,7 @@ def feed(session: PhoneSession, nals_per_picture, start: int = 0) -> None:
 
 def test_pictures_before_the_first_key_frame_are_dropped(tmp_path):
     nals = encode_pictures([textured(i) for i in range(6)], keyint=4)
-    live = LiveSession("t", {})
+    live = LiveSession("t", {}, max_frames=10)  # nobody reads here: keep every frame
     session = PhoneSession("t", "127.0.0.1", tmp_path / "session.mcap", live, min_free_bytes=0)
     feed(session, nals[1:], start=1)  # joined mid-stream: pictures 1-3 have no key frame
     session.close()
