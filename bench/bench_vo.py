@@ -1,7 +1,8 @@
 """RGB-D visual odometry: accuracy on simulated and real sessions, and speed per stage.
 
-Run as ``python bench/bench_vo.py [--sessions DIR] [--duration 60]``; prints tables and writes
-bench/results/vo.json. Simulated sessions are rendered into ``--sessions`` (reused when
+Run as ``python bench/bench_vo.py [--sessions DIR] [--duration 60] [--speed-only]``; prints
+tables and writes bench/results/vo.json (``--speed-only``: bench/results/vo_speed.json).
+Simulated sessions are rendered into ``--sessions`` (reused when
 present: rendering 60 s takes minutes). Targets (issue "Odometry front ends"): room-loop drift
 <= 1 % per metre and ATE <= 5 cm; textureless ATE <= 10 cm with losses reported; fast-turns
 losses reported and recovered; 3D Scanner App ATE <= 4 cm; Kinect steps within 6 cm / 1.5 deg;
@@ -76,6 +77,70 @@ def run(vo: RgbdOdometry, events) -> dict:
         "ms_p90": 1000 * float(np.percentile(wall, 90)),
         "cpu_ms_median": 1000 * float(np.median(cpu)),
         "stage_ms_median": {k: 1000 * float(np.median(v)) for k, v in stages.items()},
+    }
+
+
+def speed(sessions: Path, duration: float, seconds: float = 20.0) -> dict:
+    """Per-frame time by stage on the simulated room loop (640x360 colour + 320x180 depth).
+
+    The first ``seconds`` of the ``duration`` session (the one the accuracy runs use). One
+    thread (OpenCV, BLAS, numba), frames decoded beforehand, the first second (compiling and
+    initialising) left out. Wall and CPU time of the whole frame; stages in wall time.
+    """
+    from iloco.recording import SessionReader
+    from iloco.sim.session import SimOptions, write_session
+
+    path = sessions / f"room-loop-{int(duration)}.mcap"
+    if not path.exists():
+        print(f"rendering room-loop ({duration:.0f} s) into {path} ...", flush=True)
+        write_session(SimOptions(scenario="room-loop", duration=duration), path)
+    frames = [e for e in SessionReader(path).events() if isinstance(e, RgbdFrame)]
+    frames = [f for f in frames if f.t < frames[0].t + seconds]
+    shape = frames[0].colour.shape[:2], frames[0].depth.shape
+    vo = RgbdOdometry()
+    wall, cpu, stages = [], [], {}
+    for k, frame in enumerate(frames):
+        w0, c0 = time.perf_counter(), time.process_time()
+        vo.process(frame)
+        if k < 30:
+            continue
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+        for name, v in vo.timings.items():
+            stages.setdefault(name, []).append(v)
+    n = len(wall)
+    out = {
+        "frames": n,
+        "colour": list(shape[0][::-1]),
+        "depth": list(shape[1][::-1]),
+        "wall_ms": _spread(wall),
+        "cpu_ms": _spread(cpu),
+        # Median over all frames (0 where a stage did not run), and how often it ran.
+        "stages": {
+            name: {
+                "median_ms": 1000 * float(np.median(np.r_[v, np.zeros(n - len(v))])),
+                "mean_ms": 1000 * float(np.sum(v)) / n,
+                "ran_percent": 100.0 * len(v) / n,
+            }
+            for name, v in stages.items()
+        },
+        "load_average": os.getloadavg(),
+    }  # fmt: skip
+    print(f"speed: room-loop {out['colour'][0]}x{out['colour'][1]} colour + "
+          f"{out['depth'][0]}x{out['depth'][1]} depth, {n} frames, one thread, "
+          f"load average {out['load_average'][0]:.1f} (target median <= 15 ms)")  # fmt: skip
+    print(f"  {'stage':12s} {'median ms':>10s} {'mean ms':>8s} {'ran %':>6s}")
+    for name, st in out["stages"].items():
+        print(f"  {name:12s} {st['median_ms']:10.2f} {st['mean_ms']:8.2f} {st['ran_percent']:6.0f}")
+    for name, key in (("frame wall", "wall_ms"), ("frame cpu", "cpu_ms")):
+        print(f"  {name:12s} {out[key]['median']:10.2f}   p90 {out[key]['p90']:.2f}")
+    return out
+
+
+def _spread(seconds: list[float]) -> dict:
+    return {
+        "median": 1000 * float(np.median(seconds)),
+        "p90": 1000 * float(np.percentile(seconds, 90)),
     }
 
 
@@ -189,12 +254,19 @@ def main() -> None:
     )
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--no-sim", action="store_true", help="real recordings only")
+    parser.add_argument("--speed-only", action="store_true", help="only the per-stage timing")
     args = parser.parse_args()
     args.sessions.mkdir(parents=True, exist_ok=True)
+    if args.speed_only:
+        path = RESULTS.with_name("vo_speed.json")
+        path.write_text(json.dumps(speed(args.sessions, args.duration), indent=2, default=float))
+        print(f"wrote {path}")
+        return
     results: dict = {
         "machine": {"python": platform.python_version(), "cpu": platform.processor(),
                     "cores_used": 1, "load_average": os.getloadavg()},
     }  # fmt: skip
+    results["speed"] = speed(args.sessions, args.duration)
     if not args.no_sim:
         results["simulated"] = simulated(args.sessions, args.duration)
     results["3dscanner"] = scanner()

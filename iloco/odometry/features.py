@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from iloco.odometry.normals import jit_cached
+
 #: FLANN's index kind for binary descriptors (locality-sensitive hashing).
 _FLANN_INDEX_LSH = 6
 
@@ -29,14 +31,15 @@ class OrbConfig:
     grid: tuple[int, int] = (8, 6)
     scale_factor: float = 1.2
     n_levels: int = 6
-    #: FAST threshold: low, so that weak cells still get corners; the cap trims strong ones.
-    fast_threshold: int = 10
-    #: Candidates ORB may return before the grid trims them, per target feature.
-    oversample: float = 3.0
+    #: FAST threshold, tuned once so that one pass finds corners even in quiet cells (the
+    #: simulator's soft textures and real walls); the per-cell cap trims the busy ones.
+    #: A second, masked pass at a lower threshold cost a whole second detection.
+    fast_threshold: int = 7
+    #: A safety bound on the corners ORB returns before the grid trims them, far above what
+    #: a 640-wide picture has at ``fast_threshold`` (~2k simulated, ~8k real), so that
+    #: ORB's global cut never lets busy cells crowd quiet ones out.
+    max_candidates: int = 30000
     edge_threshold: int = 19
-    #: FAST threshold of the second pass over cells that got fewer than half their share
-    #: (None: no second pass).
-    second_pass_threshold: int | None = 5
     #: Local contrast equalisation (CLAHE clip limit; None: off) before detection, so that
     #: soft, low-contrast textures still give FAST corners. Descriptors are then computed
     #: on the same equalised picture in every frame, so they stay comparable.
@@ -69,20 +72,12 @@ class OrbExtractor:
         self.config = config or OrbConfig()
         c = self.config
         self._orb = cv2.ORB_create(
-            nfeatures=int(c.n_features * c.oversample),
+            nfeatures=c.max_candidates,
             scaleFactor=c.scale_factor,
             nlevels=c.n_levels,
             edgeThreshold=c.edge_threshold,
             patchSize=31,
             fastThreshold=c.fast_threshold,
-        )
-        self._orb_low = cv2.ORB_create(
-            nfeatures=int(c.n_features * c.oversample),
-            scaleFactor=c.scale_factor,
-            nlevels=c.n_levels,
-            edgeThreshold=c.edge_threshold,
-            patchSize=31,
-            fastThreshold=c.second_pass_threshold or c.fast_threshold,
         )
         self._clahe = (
             cv2.createCLAHE(clipLimit=c.clahe_clip, tileGridSize=c.clahe_tiles)
@@ -93,57 +88,63 @@ class OrbExtractor:
     def detect(self, gray: NDArray[np.uint8]) -> Features:
         """Features of a greyscale picture (H, W) uint8.
 
-        ORB keeps the globally strongest corners, which leaves quiet cells empty; a second
-        pass, masked to the cells that came up short and with a lower FAST threshold, fills
-        them (ORB-SLAM's per-cell threshold, in two calls instead of one per cell).
+        ORB returns every corner above one FAST threshold (tuned low enough for quiet
+        cells), with Harris scores and orientations; each grid cell keeps its strongest
+        ``cap``, and descriptors are computed for those only. ORB's own global cut is set
+        out of reach: with it, a busy part of the picture crowds whole cells out, and
+        refilling them with a second detection pass (ORB-SLAM's per-cell threshold) cost a
+        whole second pass over the pyramid, while scoring the extra corners costs little.
         """
         c = self.config
         if self._clahe is not None:
             gray = self._clahe.apply(gray)
         h, w = gray.shape
-        gx, gy = c.grid
-        cap = max(1, int(np.ceil(c.n_features / (gx * gy))))
-        keypoints = list(self._orb.detect(gray, None))
-        cell = self._cells(keypoints, w, h)
-        counts = np.bincount(cell, minlength=gx * gy)
-        short = counts < cap // 2
-        if short.any() and c.second_pass_threshold is not None:
-            mask = np.zeros((gy, gx), np.uint8)
-            mask.flat[np.flatnonzero(short)] = 255
-            mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
-            self._orb_low.setMaxFeatures(int(short.sum() * cap * c.oversample))
-            extra = self._orb_low.detect(gray, mask)
-            if extra:
-                keypoints += list(extra)
-                cell = self._cells(keypoints, w, h)
+        keypoints = self._orb.detect(gray, None)
         if not keypoints:
             return _empty()
+        uv = cv2.KeyPoint_convert(keypoints).astype(np.float64).reshape(-1, 2)
         response = np.array([k.response for k in keypoints], dtype=np.float32)
-        # Strongest first within each cell; a feature's rank in its cell decides if it stays.
-        order = np.lexsort((-response, cell))
-        sorted_cell = cell[order]
-        first = np.searchsorted(sorted_cell, sorted_cell, side="left")
-        rank = np.arange(len(order)) - first
-        keep = np.sort(order[rank < cap])
-        kept = [keypoints[i] for i in keep]
-        kept, desc = self._orb.compute(gray, kept)
+        keep = grid_cap(uv, response, (w, h), c.grid, c.n_features)
+        kept, desc = self._orb.compute(gray, [keypoints[i] for i in keep])
         if desc is None or not kept:
             return _empty()
         return Features(
-            np.array([k.pt for k in kept], dtype=np.float64),
+            cv2.KeyPoint_convert(kept).astype(np.float64).reshape(-1, 2),
             desc,
             np.array([k.octave for k in kept], dtype=np.int32),
             np.array([k.response for k in kept], dtype=np.float32),
         )
 
-    def _cells(self, keypoints: list, w: int, h: int) -> NDArray[np.int64]:
-        gx, gy = self.config.grid
-        if not keypoints:
-            return np.zeros(0, dtype=np.int64)
-        uv = np.array([k.pt for k in keypoints], dtype=np.float64)
-        cu = np.clip((uv[:, 0] * gx / w).astype(np.int64), 0, gx - 1)
-        cv = np.clip((uv[:, 1] * gy / h).astype(np.int64), 0, gy - 1)
-        return cu + gx * cv
+
+def grid_cells(
+    uv: NDArray[np.float64], size: tuple[int, int], grid: tuple[int, int]
+) -> NDArray[np.int64]:
+    """The grid cell (row-major index) each pixel position falls in."""
+    w, h = size
+    gx, gy = grid
+    cu = np.clip((uv[:, 0] * gx / w).astype(np.int64), 0, gx - 1)
+    cv = np.clip((uv[:, 1] * gy / h).astype(np.int64), 0, gy - 1)
+    return cu + gx * cv
+
+
+def grid_cap(
+    uv: NDArray[np.float64],
+    response: NDArray[np.float32],
+    size: tuple[int, int],
+    grid: tuple[int, int],
+    n_features: int,
+) -> NDArray[np.int64]:
+    """Indices (ascending) of the points kept when each grid cell keeps its strongest
+    ``ceil(n_features / cells)``: a cap per cell spreads the features over the picture."""
+    gx, gy = grid
+    cap = max(1, int(np.ceil(n_features / (gx * gy))))
+    cell = grid_cells(uv, size, grid)
+    # Strongest first within each cell; a feature's rank in its cell decides if it stays.
+    order = np.lexsort((-response, cell))
+    sorted_cell = cell[order]
+    first = np.searchsorted(sorted_cell, sorted_cell, side="left")
+    rank = np.arange(len(order)) - first
+    return np.sort(order[rank < cap])
 
 
 def _empty() -> Features:
@@ -277,8 +278,15 @@ def match_candidates(
     if len(qi) == 0:
         return np.zeros((0, 2), np.int64)
     dist = hamming_pairs(query, train, qi, tj)
-    # Nearest two per query: sort the pairs by (query, distance).
-    order = np.lexsort((dist, qi))
+    # Pairs too far apart to be a best match, or to fail one's ratio test as the second
+    # nearest, change nothing: dropping them first leaves few to sort (random ORB
+    # descriptors lie ~128 bits apart).
+    near = dist <= c.max_distance / max(c.ratio, 1e-6)
+    qi, tj, dist = qi[near], tj[near], dist[near]
+    if len(qi) == 0:
+        return np.zeros((0, 2), np.int64)
+    # Nearest two per query: sort the pairs by (query, distance) in one key (distance < 512).
+    order = np.argsort(qi * 512 + dist, kind="stable")
     sq, sd, st = qi[order], dist[order], tj[order]
     starts = np.flatnonzero(np.r_[True, sq[1:] != sq[:-1]])
     ends = np.r_[starts[1:], len(sq)]
@@ -288,9 +296,118 @@ def match_candidates(
     ok = (d1 <= c.max_distance) & (d1 < c.ratio * d2)
     if c.mutual:
         # Nearest query per train point: sort the pairs by (train, distance).
-        order_t = np.lexsort((dist, tj))
-        first_t = order_t[np.r_[True, tj[order_t][1:] != tj[order_t][:-1]]]
+        order_t = np.argsort(tj * 512 + dist, kind="stable")
+        st_t = tj[order_t]
+        first_t = order_t[np.r_[True, st_t[1:] != st_t[:-1]]]
         best_q_of_t = np.full(len(train), -1, dtype=np.int64)
         best_q_of_t[tj[first_t]] = qi[first_t]
         ok &= best_q_of_t[t_best] == q_best
     return np.stack([q_best[ok], t_best[ok]], axis=1).astype(np.int64)
+
+
+def guided_match(
+    query_uv: NDArray[np.float64],
+    query: NDArray[np.uint8],
+    predicted_uv: NDArray[np.float64],
+    train: NDArray[np.uint8],
+    gate_px: float,
+    config: MatchConfig | None = None,
+) -> NDArray[np.int64]:
+    """Matches (K, 2) of ``(query_i, train_j)`` where query ``i`` lies within ``gate_px`` of
+    train point ``j``'s predicted pixel; ratio test and mutual check among those candidates.
+
+    The same matches as :func:`match_candidates` over every pair within the gate, found in
+    one compiled pass: queries are bucketed in cells of side ``gate_px``, so each predicted
+    position looks at the 3x3 cells around it and cost grows with the pairs, not with
+    queries x train points. Train points with a non-finite prediction are skipped.
+    """
+    c = config or MatchConfig()
+    quv = np.ascontiguousarray(query_uv, dtype=np.float64).reshape(-1, 2)
+    puv = np.ascontiguousarray(predicted_uv, dtype=np.float64).reshape(-1, 2)
+    if len(quv) == 0 or len(puv) == 0 or gate_px <= 0:
+        return np.zeros((0, 2), np.int64)
+    q64 = np.ascontiguousarray(query, dtype=np.uint8).view(np.uint64)
+    t64 = np.ascontiguousarray(train, dtype=np.uint8).view(np.uint64)
+    return _guided_match_kernel(
+        quv, q64, puv, t64, float(gate_px), float(c.ratio), int(c.max_distance), bool(c.mutual)
+    )
+
+
+@jit_cached
+def _popcount64(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@jit_cached
+def _guided_match_kernel(quv, q64, puv, t64, gate, ratio, max_distance, mutual):
+    n, m, words = quv.shape[0], puv.shape[0], q64.shape[1]
+    # Bucket the queries (counting sort by cell).
+    u0, v0 = quv[0, 0], quv[0, 1]
+    u1, v1 = u0, v0
+    for i in range(n):
+        u0, u1 = min(u0, quv[i, 0]), max(u1, quv[i, 0])
+        v0, v1 = min(v0, quv[i, 1]), max(v1, quv[i, 1])
+    cols = int((u1 - u0) / gate) + 1
+    rows = int((v1 - v0) / gate) + 1
+    cell = np.empty(n, np.int64)
+    start = np.zeros(cols * rows + 1, np.int64)
+    for i in range(n):
+        cell[i] = int((quv[i, 0] - u0) / gate) + cols * int((quv[i, 1] - v0) / gate)
+        start[cell[i] + 1] += 1
+    for k in range(cols * rows):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    members = np.empty(n, np.int64)
+    for i in range(n):
+        members[fill[cell[i]]] = i
+        fill[cell[i]] += 1
+    big = 1 << 20
+    q_d1 = np.full(n, big, np.int64)
+    q_d2 = np.full(n, big, np.int64)
+    q_t = np.full(n, -1, np.int64)
+    t_d = np.full(m, big, np.int64)
+    t_q = np.full(m, -1, np.int64)
+    gate2 = gate * gate
+    for j in range(m):
+        pu, pv = puv[j, 0], puv[j, 1]
+        if not (np.isfinite(pu) and np.isfinite(pv)):
+            continue
+        cu = int(np.floor((pu - u0) / gate))
+        cv = int(np.floor((pv - v0) / gate))
+        for r in range(max(cv - 1, 0), min(cv + 2, rows)):
+            for col in range(max(cu - 1, 0), min(cu + 2, cols)):
+                k = col + cols * r
+                for s in range(start[k], start[k + 1]):
+                    i = members[s]
+                    du, dv = quv[i, 0] - pu, quv[i, 1] - pv
+                    if du * du + dv * dv >= gate2:
+                        continue
+                    d = 0
+                    for w in range(words):
+                        d += _popcount64(q64[i, w] ^ t64[j, w])
+                    if d < q_d1[i]:
+                        q_d2[i] = q_d1[i]
+                        q_d1[i] = d
+                        q_t[i] = j
+                    elif d < q_d2[i]:
+                        q_d2[i] = d
+                    if d < t_d[j]:
+                        t_d[j] = d
+                        t_q[j] = i
+    out = np.empty((n, 2), np.int64)
+    k = 0
+    for i in range(n):
+        j = q_t[i]
+        if j < 0 or q_d1[i] > max_distance:
+            continue
+        if q_d2[i] < big and not (q_d1[i] < ratio * q_d2[i]):
+            continue
+        if mutual and t_q[j] != i:
+            continue
+        out[k, 0] = i
+        out[k, 1] = j
+        k += 1
+    return out[:k].copy()

@@ -24,8 +24,9 @@ FloatArray = NDArray[np.float32]
 DEFAULT_CONFIDENCE_WEIGHTS = (0.0, 0.3, 1.0)
 
 
-def _jit(fn):
-    """``numba.njit``, cached on disk when some cache location is writable."""
+def jit_cached(fn):
+    """``numba.njit``, cached on disk when some cache location is writable (the odometry's
+    kernels share it)."""
     try:
         return numba.njit(cache=True)(fn)
     except RuntimeError:  # no writable cache location (read-only install)
@@ -58,7 +59,7 @@ class DepthPyramid:
         return self.levels[0]
 
 
-@_jit
+@jit_cached
 def _downsample(depth, weight, rel_tol, abs_tol, out_d, out_w):
     h, w = out_d.shape
     for v in range(h):
@@ -89,7 +90,7 @@ def _downsample(depth, weight, rel_tol, abs_tol, out_d, out_w):
             out_w[v, u] = sw / n
 
 
-@_jit
+@jit_cached
 def _smooth(depth, weight, radius, rel_tol, abs_tol, out):
     """Edge-preserving mean: neighbours within a gaussian window and within a depth
     tolerance of the centre pixel (a cheap bilateral filter that never blends surfaces)."""
@@ -125,7 +126,7 @@ def _smooth(depth, weight, radius, rel_tol, abs_tol, out):
             out[v, u] = sz / sw
 
 
-@_jit
+@jit_cached
 def _vertex_normal(depth, weight, fx, fy, cx, cy, max_jump_rel, radius, V, N, W):
     """Points, and normals as the cross product of the two tangents averaged over a
     (2r+1)^2 window (a plane fit's worth of noise reduction at the cost of a few reads)."""
@@ -203,7 +204,7 @@ def _vertex_normal(depth, weight, fx, fy, cx, cy, max_jump_rel, radius, V, N, W)
             W[v, u] = weight[v, u]
 
 
-@_jit
+@jit_cached
 def _erode_edges(W, radius):
     """Zero the weight within ``radius`` pixels of any pixel without a normal: points next
     to occluding edges and holes match the wrong surface after a small motion."""

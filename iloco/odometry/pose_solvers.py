@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from iloco.geometry import invert_pose, se3_exp, so3_log
+from iloco.geometry import invert_pose, se3_exp, se3_log, so3_log
 
 FloatArray = NDArray[np.float64]
 
@@ -107,9 +107,12 @@ def ransac_rigid(
     best_count = 0
     done = 0
     needed = max_iterations
-    batch = 64
+    # A small first batch: with mostly good matches (tracking), a dozen hypotheses already
+    # reach ``confidence``; larger batches follow when they do not.
+    batch = 16
     while done < min(needed, max_iterations):
         m = min(batch, max_iterations - done)
+        batch = 64
         # Three distinct indices per hypothesis.
         idx = (
             np.argsort(rng.random((m, n)), axis=1)[:, :3] if n < 64 else rng.integers(0, n, (m, 3))
@@ -385,6 +388,21 @@ def pose_covariance(information: ArrayLike, variance_factor: float = 1.0) -> Flo
     return 0.5 * (cov + cov.T)
 
 
+def pose_chi2(
+    T_a: ArrayLike, covariance_a: ArrayLike, T_b: ArrayLike, covariance_b: ArrayLike
+) -> float:
+    """Chi-square (6 dof) of the difference of two estimates of one pose, each with a 6x6
+    right-perturbation covariance ``(omega, v)``: large when they disagree by more than
+    their covariances allow. A direction one of them cannot see (huge variance there)
+    does not count. Inf when the summed covariance is singular."""
+    d = se3_log(invert_pose(T_b) @ np.asarray(T_a, dtype=float))
+    S = np.asarray(covariance_a, dtype=float) + np.asarray(covariance_b, dtype=float)
+    try:
+        return float(d @ np.linalg.solve(S, d))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
 def relative_motion(T_a: ArrayLike, T_b: ArrayLike) -> tuple[float, float]:
     """Translation (m) and rotation angle (rad) of ``T_a^-1 T_b``: how far apart two poses are."""
     D = invert_pose(T_a) @ np.asarray(T_b, dtype=float)
@@ -396,6 +414,7 @@ __all__ = [
     "Refinement",
     "kabsch",
     "pnp_ransac",
+    "pose_chi2",
     "pose_covariance",
     "ransac_rigid",
     "refine_pose",

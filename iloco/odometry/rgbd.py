@@ -12,10 +12,12 @@ points should appear.
 Frames without colour, or with too little texture, go to a fallback aligner (depth ICP)
 against the keyframe's depth; when there is none, or it fails too, the frame is reported
 ``LOST`` with the reason, the pose is the prediction, and the next frames try the last
-keyframe again (``RECOVERED`` when they succeed). A visual pose that is implausibly fast,
-or that comes from few inliers and strays far from the prediction, goes to the fallback too.
-Depth ICP then holds to the constant-velocity prediction as a soft prior (a plain wall leaves
-directions it cannot see) and keeps its keyframe until the camera has moved on.
+keyframe again (``RECOVERED`` when they succeed). A visual pose that is implausibly fast goes
+to the fallback too; one from few inliers is checked against depth ICP and replaced by ICP's
+when the two disagree beyond their covariances (chi-square). Depth ICP holds to the
+constant-velocity prediction as a soft prior (a plain wall leaves directions it cannot see),
+keeps its keyframe until the camera has moved on, and after a degenerate alignment the
+prediction's velocity fades: the unseen directions were predicted, not measured.
 
 World frame: the first keyframe's camera frame (or ``initial_pose`` when given): vision alone
 cannot know gravity.
@@ -38,11 +40,13 @@ from iloco.odometry.features import (
     MatchConfig,
     OrbConfig,
     OrbExtractor,
+    guided_match,
     match,
-    match_candidates,
 )
+from iloco.odometry.normals import jit_cached
 from iloco.odometry.pose_solvers import (
     pnp_ransac,
+    pose_chi2,
     ransac_rigid,
     refine_pose,
     relative_motion,
@@ -96,17 +100,19 @@ class RgbdVoConfig:
     #: Motion faster than this between consecutive estimates is implausible (None: no check).
     max_speed: float | None = 4.0
     max_angular_rate: float | None = 8.0
-    #: A visual pose from fewer inliers than this that strays from the prediction by more
-    #: than ``weak_max_correction`` (m, deg) is doubted: the fallback is tried instead.
-    #: Off (0) by default: 150 helped textureless (104 -> 75 cm) but cost room-loop
-    #: (9.4 -> 16.4 cm over 60 s), where good vision was overruled by ICP.
-    weak_inliers: int = 0
-    weak_max_correction: tuple[float, float] = (0.05, 5.0)
+    #: A visual pose from fewer inliers than this is checked against depth ICP, and replaced
+    #: by ICP's when the two differ by more than ``weak_chi2`` (chi-square, 6 dof, in their
+    #: combined covariance). A threshold on the distance from the prediction instead
+    #: (an earlier rule) also overruled good vision on the textured room loop.
+    weak_inliers: int = 150
+    weak_chi2: float = 22.5
     #: New keyframe when the inliers fall below this fraction of those of the first frame
     #: tracked against the keyframe (how much of what it could see is still in view) ...
-    keyframe_overlap: float = 0.6
+    #: Each new keyframe adds its own error: 0.5 and 60 (from 0.6 and 80) cut the room
+    #: loop's keyframes from 267 to 181 in 60 s and its ATE from 5.4 to 4.6 cm.
+    keyframe_overlap: float = 0.5
     #: ... or fewer inliers than this, or the camera moved/turned/waited this far from it.
-    keyframe_min_inliers: int = 80
+    keyframe_min_inliers: int = 60
     keyframe_translation: float = 0.3
     keyframe_rotation_deg: float = 15.0
     keyframe_interval: float = 3.0
@@ -114,6 +120,9 @@ class RgbdVoConfig:
     reinit_after: float = 1.0
     #: The prediction's velocity decays with this time constant (s) while tracking is lost.
     lost_velocity_decay: float = 0.3
+    #: After a degenerate fallback alignment the prediction's velocity decays with this time
+    #: constant (s; 0: not at all): the unseen directions were predicted, not measured.
+    degenerate_velocity_decay: float = 0.3
     #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
     #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
     fallback_speed_sigma: float = 0.3
@@ -164,6 +173,8 @@ class _Track:
     inliers: int
     method: str
     info: dict
+    #: Inlier keypoints (N, 2) in the working picture's pixels (visual tracks only).
+    inlier_uv: FloatArray | None = None
 
 
 def depth_at(
@@ -181,47 +192,54 @@ def depth_at(
     differs by more than ``depth_edge`` (relative): there colour and depth disagree.
     """
     n = len(uv)
-    out = np.full(n, np.nan)
     if frame.depth is None or n == 0:
-        return out
+        return np.full(n, np.nan)
     D = frame.depth_intrinsics
-    h, w = frame.depth.shape
     ud = (uv[:, 0] - K.cx) / K.fx * D.fx + D.cx
     vd = (uv[:, 1] - K.cy) / K.fy * D.fy + D.cy
-    iu = np.rint(ud).astype(int)
-    iv = np.rint(vd).astype(int)
-    inside = (iu >= 1) & (iu < w - 1) & (iv >= 1) & (iv < h - 1)
-    sel = np.flatnonzero(inside)
-    iu, iv, ud, vd = iu[sel], iv[sel], ud[sel], vd[sel]
-    patch = np.stack(
-        [frame.depth[iv + dv, iu + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], axis=1
-    ).astype(float)
-    good = np.isfinite(patch).all(axis=1)
-    patch = np.where(good[:, None], patch, 1.0)
-    z_mid = patch[:, 4]
-    spread = patch.max(axis=1) - patch.min(axis=1)
-    ok = good & (z_mid >= config.min_depth) & (z_mid <= config.max_depth)
-    ok &= spread <= config.depth_edge * z_mid
+    depth = np.ascontiguousarray(frame.depth, dtype=np.float32)
     if frame.confidence is not None and config.min_confidence > 0:
-        conf = np.stack(
-            [frame.confidence[iv + dv, iu + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], 1
-        )
-        ok &= conf.min(axis=1) >= config.min_confidence
-    # Bilinear weights inside the 3x3 patch (the four pixels around (ud, vd)).
-    fu, fv = ud - iu, vd - iv  # in [-0.5, 0.5]
-    u0 = np.where(fu < 0, 0, 1)  # column of the left pixel in the patch
-    v0 = np.where(fv < 0, 0, 1)
-    au = fu - (u0 - 1)  # in [0, 1]: fraction towards the right pixel
-    av = fv - (v0 - 1)
-    rows = np.arange(len(sel))
-
-    def at(dv, du):
-        return patch[rows, (v0 + dv) * 3 + (u0 + du)]
-
-    z = (1 - av) * ((1 - au) * at(0, 0) + au * at(0, 1)) + av * (
-        (1 - au) * at(1, 0) + au * at(1, 1)
+        conf = np.ascontiguousarray(frame.confidence, dtype=np.uint8)
+        min_conf = int(config.min_confidence)
+    else:
+        conf = np.zeros((1, 1), np.uint8)
+        min_conf = 0
+    return _depth_at_kernel(
+        ud, vd, depth, conf, min_conf, config.min_depth, config.max_depth, config.depth_edge
     )
-    out[sel] = np.where(ok, z, np.nan)
+
+
+@jit_cached
+def _depth_at_kernel(ud, vd, depth, conf, min_conf, min_depth, max_depth, edge):
+    h, w = depth.shape
+    out = np.full(ud.shape[0], np.nan)
+    for k in range(ud.shape[0]):
+        if not (np.isfinite(ud[k]) and np.isfinite(vd[k])):
+            continue
+        iu = int(np.rint(ud[k]))
+        iv = int(np.rint(vd[k]))
+        if iu < 1 or iu >= w - 1 or iv < 1 or iv >= h - 1:
+            continue
+        lo, hi = np.inf, -np.inf
+        good = True
+        for dv in range(-1, 2):
+            for du in range(-1, 2):
+                z = depth[iv + dv, iu + du]
+                if not np.isfinite(z) or (min_conf > 0 and conf[iv + dv, iu + du] < min_conf):
+                    good = False
+                lo = min(lo, z)
+                hi = max(hi, z)
+        z_mid = depth[iv, iu]
+        if not good or z_mid < min_depth or z_mid > max_depth or hi - lo > edge * z_mid:
+            continue
+        # Bilinear between the four depth pixels around (ud, vd), all inside the 3x3 patch.
+        u0 = int(np.floor(ud[k]))
+        v0 = int(np.floor(vd[k]))
+        au = ud[k] - u0
+        av = vd[k] - v0
+        out[k] = (1 - av) * ((1 - au) * depth[v0, u0] + au * depth[v0, u0 + 1]) + av * (
+            (1 - au) * depth[v0 + 1, u0] + au * depth[v0 + 1, u0 + 1]
+        )
     return out
 
 
@@ -320,11 +338,15 @@ class RgbdOdometry:
         self._last_T: FloatArray | None = None
         self._velocity = np.zeros(6)  # body-frame twist (omega, v) per second
         self._lost_since: float | None = None
+        self._last_degenerate = False
         self._fallback_prev: tuple[float, FloatArray] | None = None
         self._fallback_now: tuple[float, FloatArray] | None = None
         #: Per-stage seconds of the last frame (for benchmarks).
         self.timings: dict[str, float] = {}
         self.keyframes: list[float] = []
+        #: The last frame's inlier keypoints (N, 2) in colour pixels, or None (a frame not
+        #: tracked by vision): for a live viewer. Only the last frame's: memory stays flat.
+        self.last_inlier_pixels: FloatArray | None = None
 
     # -- the Odometry protocol ------------------------------------------------------------
 
@@ -333,6 +355,7 @@ class RgbdOdometry:
         if not isinstance(event, RgbdFrame):
             return None
         self.timings = {}
+        self.last_inlier_pixels = None
         frame = event
         self._feed_fallback_odometry(frame)
         prep = self._prepare(frame)
@@ -343,6 +366,15 @@ class RgbdOdometry:
             self._times.append(estimate.t)
             self._poses.append(estimate.T_world_from_cam)
         return estimate
+
+    def map_points_world(self) -> FloatArray:
+        """The current keyframe's map points (M, 3) in the world frame (empty without a
+        visual keyframe): what a live viewer draws as the local map."""
+        kf = self._kf
+        if kf is None or not kf.visual:
+            return np.zeros((0, 3))
+        R, t = kf.T_world_from_kf[:3, :3], kf.T_world_from_kf[:3, 3]
+        return kf.points @ R.T + t
 
     def trajectory(self) -> Trajectory:
         """Every estimate so far (lost frames included, at their predicted poses)."""
@@ -430,12 +462,18 @@ class RgbdOdometry:
         velocity = self._velocity
         if self._lost_since is not None:
             velocity = velocity * np.exp(-(t - self._lost_since) / cfg.lost_velocity_decay)
+        elif self._last_degenerate and cfg.degenerate_velocity_decay > 0:
+            # The last pose came from a degenerate alignment, which kept the prediction in
+            # the directions it could not see: that velocity was never measured, so it
+            # fades, instead of carrying one bad step on through a whole plain wall.
+            velocity = velocity * np.exp(-dt / cfg.degenerate_velocity_decay)
         T_pred = _predict(self._last_T, velocity, dt)
         T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_pred
         trusted = self._lost_since is None
 
         reasons: list[str] = []
         track: _Track | None = None
+        checked_fallback = False
         if prep.frame.colour is None:
             reasons.append("no colour")
         elif len(prep.features) < cfg.min_features:
@@ -450,27 +488,31 @@ class RgbdOdometry:
                 # Wrong matches on weak texture can give a confident but absurd pose: then
                 # the fallback gets its chance before the frame is declared lost.
                 implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
-                if not implausible and track.inliers < cfg.weak_inliers and trusted:
-                    dist, angle = relative_motion(T_kf_from_pred, track.T_kf_from_cur)
-                    max_m, max_deg = cfg.weak_max_correction
-                    if dist > max_m or np.degrees(angle) > max_deg:
-                        implausible = f"weak and far from the prediction ({dist:.2f} m)"
                 if implausible:
                     reasons.append(f"vision: {implausible}")
                     track = None
+                elif track.inliers < cfg.weak_inliers and trusted:
+                    checked = self._check_weak_vision(prep, kf, T_kf_from_pred, track)
+                    if checked is not None:
+                        track, why = checked
+                        reasons.append(why)
+                        checked_fallback = True
         if track is None and self.has_fallback and prep.frame.depth is not None:
             track, why = self._track_fallback(prep, kf, T_kf_from_pred)
+            checked_fallback = track is not None
             if track is None:
                 reasons.append(why)
-            else:
-                implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
-                if implausible:
-                    reasons.append(f"fallback: {implausible}")
-                    track = None
+        if checked_fallback and track is not None:
+            implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
+            if implausible:
+                reasons.append(f"fallback: {implausible}")
+                track = None
         clock = _Clock(self.timings)
 
         if track is None:
             return self._lost(prep, T_pred, "; ".join(reasons))
+        if track.inlier_uv is not None:
+            self.last_inlier_pixels = _to_colour_pixels(track.inlier_uv, prep.K, prep.frame)
 
         state = TrackingState.OK if self._lost_since is None else TrackingState.RECOVERED
         info = dict(track.info)
@@ -480,6 +522,7 @@ class RgbdOdometry:
         if state is TrackingState.RECOVERED:
             info["lost_for_s"] = t - self._lost_since
         self._lost_since = None
+        self._last_degenerate = bool(track.info.get("degenerate", False))
         T_world = kf.T_world_from_kf @ track.T_kf_from_cur
         self._update_motion(T_world, t)
         covariance = None if track.covariance is None else track.covariance * cfg.covariance_scale
@@ -591,7 +634,14 @@ class RgbdOdometry:
             "keyframe_points": len(kf.points),
         }
         return (
-            _Track(invert_pose(refined.T_cam_from_ref), refined.covariance, inliers, "vo", info),
+            _Track(
+                invert_pose(refined.T_cam_from_ref),
+                refined.covariance,
+                inliers,
+                "vo",
+                info,
+                uv[err_final < cfg.pnp_threshold_px],
+            ),
             "",
         )
 
@@ -599,19 +649,46 @@ class RgbdOdometry:
         """Matches within ``gate_px`` of each map point's predicted pixel (exact distances)."""
         cfg = self.config
         assert kf.features is not None
-        ok = np.isfinite(uv_pred).all(axis=1)
-        if ok.sum() < cfg.min_inliers:
+        if np.isfinite(uv_pred).all(axis=1).sum() < cfg.min_inliers:
             return np.zeros((0, 2), np.int64)
-        # Candidate pairs: every feature within the gate of a predicted position. A dense
-        # distance test (features x map points) is cheaper here than a spatial index.
-        tj_ok = np.flatnonzero(ok)
-        pred = uv_pred[tj_ok].astype(np.float32)
-        uv = feats.uv.astype(np.float32)
-        du = uv[:, 0:1] - pred[None, :, 0]
-        dv = uv[:, 1:2] - pred[None, :, 1]
-        qi, k = np.nonzero(du * du + dv * dv < np.float32(cfg.gate_px**2))
-        tj = tj_ok[k]
-        return match_candidates(feats.descriptors, kf.features.descriptors, qi, tj, cfg.match)
+        return guided_match(
+            feats.uv, feats.descriptors, uv_pred, kf.features.descriptors, cfg.gate_px, cfg.match
+        )
+
+    def _check_weak_vision(
+        self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray, vision: _Track
+    ) -> tuple[_Track, str] | None:
+        """A visual pose from few inliers, checked against depth ICP.
+
+        Few inliers on weak texture may be chance agreement among wrong matches, which the
+        solver reports with a confident covariance. ICP, run from the prediction, measures
+        the directions the depth sees (its covariance is huge in the others). When the two
+        differ by more than their covariances allow (chi-square in the tangent space of the
+        pose from the keyframe), vision is not trusted and ICP's pose is returned with the
+        reason; when they agree, or nothing can be checked, None: vision stands.
+        """
+        cfg = self.config
+        if not isinstance(self._fallback, IcpAligner) or prep.frame.depth is None:
+            return None
+        if vision.covariance is None:
+            return None
+        icp_track, _ = self._track_fallback(prep, kf, T_kf_from_pred)
+        if icp_track is None or icp_track.covariance is None:
+            return None
+        chi2 = pose_chi2(
+            vision.T_kf_from_cur,
+            vision.covariance * cfg.covariance_scale,
+            icp_track.T_kf_from_cur,
+            icp_track.covariance,
+        )
+        if not np.isfinite(chi2) or chi2 <= cfg.weak_chi2:
+            vision.info["weak_chi2"] = chi2
+            return None
+        icp_track.info["weak_chi2"] = chi2
+        why = (
+            f"vision: weak ({vision.inliers} inliers) and inconsistent with depth (chi2 {chi2:.0f})"
+        )
+        return icp_track, why
 
     def _track_fallback(
         self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray
@@ -737,6 +814,14 @@ class RgbdOdometry:
             or np.degrees(angle) > cfg.keyframe_rotation_deg
             or t - kf.t > cfg.keyframe_interval
         )
+
+
+def _to_colour_pixels(uv: FloatArray, K: Intrinsics, frame: RgbdFrame) -> FloatArray:
+    """Pixels of the working picture (intrinsics ``K``) in the frame's colour picture."""
+    C = frame.intrinsics
+    return np.stack(
+        [(uv[:, 0] - K.cx) / K.fx * C.fx + C.cx, (uv[:, 1] - K.cy) / K.fy * C.fy + C.cy], axis=1
+    )
 
 
 def _project(T_cam_from_ref: FloatArray, points: FloatArray, K: FloatArray) -> FloatArray:

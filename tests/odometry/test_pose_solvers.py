@@ -162,3 +162,19 @@ def test_pose_covariance_of_a_rank_deficient_information_is_finite():
 def test_refinement_needs_points(n):
     with pytest.raises(ValueError):
         refine_pose(np.eye(4), np.ones((n, 3)), np.ones((n, 2)), K)
+
+
+def test_pose_chi2_ignores_directions_one_estimate_cannot_see():
+    from iloco.geometry import se3_exp
+    from iloco.odometry.pose_solvers import pose_chi2
+
+    T = se3_exp(np.array([0.1, -0.2, 0.05, 0.3, 0.1, 2.0]))
+    sharp = np.eye(6) * 1e-4  # 1 cm, 0.01 rad
+    off_x = T @ se3_exp(np.array([0, 0, 0, 0.05, 0, 0]))  # 5 cm along x
+    # 5 cm apart with 1 cm sigma each: 0.05^2 / (2 * 1e-4).
+    assert np.isclose(pose_chi2(off_x, sharp, T, sharp), 12.5)
+    assert pose_chi2(T, sharp, T, sharp) < 1e-12
+    blind_x = sharp.copy()
+    blind_x[3, 3] = 1.0  # one estimate cannot see x (a plain wall)
+    assert pose_chi2(off_x, sharp, T, blind_x) < 0.01
+    assert np.isinf(pose_chi2(T, np.zeros((6, 6)), T, np.zeros((6, 6))))

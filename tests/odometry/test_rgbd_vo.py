@@ -13,6 +13,8 @@ from iloco.odometry.features import (
     MatchConfig,
     OrbConfig,
     OrbExtractor,
+    grid_cap,
+    guided_match,
     match,
     match_candidates,
 )
@@ -72,6 +74,35 @@ def test_candidate_matching_applies_ratio_and_mutual_checks():
     assert sorted(map(tuple, pairs)) == [(0, 0), (1, 1)]
 
 
+def test_guided_match_equals_candidate_matching_over_every_pair_in_the_gate():
+    """The compiled guided matcher against the plain one fed all pairs within the gate."""
+    rng = np.random.default_rng(1)
+    n, m, gate = 900, 700, 25.0
+    uv = rng.uniform(0, 640, (n, 2)) * [1, 360 / 640]
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    owner = rng.permutation(n)[:m]
+    train = desc[owner].copy()
+    train ^= ((rng.random((m, 32)) < 0.06) * rng.integers(1, 256, (m, 32))).astype(np.uint8)
+    pred = uv[owner] + rng.normal(0, 6, (m, 2))
+    pred[:15] = np.nan  # behind the camera
+    pairs = guided_match(uv, desc, pred, train, gate, MatchConfig())
+    ok = np.isfinite(pred).all(axis=1)
+    near = np.linalg.norm(uv[:, None] - pred[None], axis=2) < gate
+    near[:, ~ok] = False
+    qi, tj = np.nonzero(near)
+    expected = match_candidates(desc, train, qi, tj, MatchConfig())
+    assert len(pairs) > 0.8 * m
+    assert sorted(map(tuple, pairs)) == sorted(map(tuple, expected))
+    assert np.mean(owner[pairs[:, 1]] == pairs[:, 0]) > 0.99
+
+
+def test_grid_cap_keeps_the_strongest_per_cell():
+    uv = np.array([[10.0, 10], [20, 20], [30, 30], [600, 300], [610, 310]])
+    response = np.array([1.0, 3.0, 2.0, 0.5, 0.1], np.float32)
+    keep = grid_cap(uv, response, (640, 360), (2, 2), n_features=8)  # cap 2 per cell
+    assert list(keep) == [1, 2, 3, 4]
+
+
 # -- depth at keypoints --------------------------------------------------------------------
 
 
@@ -125,6 +156,13 @@ def test_a_frame_that_moved_reports_the_true_motion_on_a_synthetic_scene():
     assert np.degrees(rotation_angle(est.T_world_from_cam[:3, :3])) < 0.1
     cov = est.covariance
     assert cov.shape == (6, 6) and np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > 0
+    # What a live viewer reads: this frame's inliers in colour pixels, the map in the world.
+    pixels = vo.last_inlier_pixels
+    assert pixels is not None and pixels.shape == (est.inliers, 2)
+    assert np.all((pixels >= 0) & (pixels < [640, 360]))
+    points = vo.map_points_world()
+    assert points.ndim == 2 and points.shape[1] == 3 and len(points) >= est.inliers
+    assert np.allclose(points[:, 2], 2.0, atol=0.01)  # the wall
 
 
 # -- whole runs -----------------------------------------------------------------------------
@@ -211,6 +249,7 @@ def test_depth_only_frames_without_fallback_are_reported_lost(room_loop):
     est = vo.process(depth_only)
     assert est is not None and est.state is TrackingState.LOST
     assert "no colour" in est.info["reason"]
+    assert vo.last_inlier_pixels is None  # nothing tracked by vision in this frame
 
 
 def test_a_fallback_bridges_frames_vision_cannot_track(room_loop):
@@ -259,8 +298,11 @@ def test_3dscanner_vo_with_icp_fallback_against_arkit(shared_data):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: the first step (0.41 m with a 25 deg turn) gets too few ORB inliers "
-    "and ICP converges 0.4 m off; the other steps pass",
+    reason="step 0 cannot pass against pose.txt: PnP on geometrically verified ORB matches fits "
+    "the images to 0.84 px where pose.txt's step leaves 8.3 px, 10 cm from it (depth scale, "
+    "intrinsics and camera-to-world order checked: scale 1.0 and c2w fit best). Steps 1-3 are "
+    "within 6 cm / 1.5 deg for that PnP, but the front end loses them: after step 0 (25 deg "
+    "turn, 10-18 inliers) every frame is matched against frame 0, across 0.7-1.1 m baselines",
 )
 def test_kinect_relative_poses(shared_data):
     """Five Kinect frames with wide baselines: each step within 6 cm / 1.5 deg of pose.txt."""
