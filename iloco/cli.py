@@ -433,6 +433,20 @@ def run_command(
     if result.evaluation is not None:
         print_evaluation(result.evaluation, console)
     console.print(f"outputs in {out}/")
+    if viewer and "web" in viewer.split(","):
+        _keep_web_viewer()
+
+
+def _keep_web_viewer() -> None:
+    """The web viewer lives in this process: keep it up until the user is done looking."""
+    import time
+
+    console.print("the rerun web viewer stays up until Ctrl-C")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
 
 
 @app.command("compare")
@@ -792,8 +806,16 @@ def demo_command(
         f"outputs in {folder}/: session.mcap (the recording), trajectory.tum, "
         "trajectory_online.tum, reference.tum, metrics.json, eval.png, run.json"
     )
-    if any(c.name == "report" for c in app.registered_commands):
-        console.print(f"report: `iloco report {folder}`")
+    from iloco.report import write_report
+
+    try:
+        page = write_report(folder)
+    except (OSError, ValueError) as err:
+        console.print(f"no report: {err}")
+    else:
+        console.print(f"[bold]report[/]: {page}")
+    if viewer and "web" in viewer.split(","):
+        _keep_web_viewer()
 
 
 @app.command("report")

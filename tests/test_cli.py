@@ -114,3 +114,4 @@ def test_demo_runs_the_live_phone_path_and_scores_it(tmp_path, monkeypatch):
     assert metrics["matched"] >= 40
     assert metrics["ate"]["rmse"] < 0.05  # 6 s in a textured room
     assert "outputs in" in text and "ATE RMSE" in text  # where they are, and the accuracy
+    assert f"report: {folder / 'report.html'}" in text and (folder / "report.html").exists()
