@@ -114,4 +114,5 @@ def test_demo_runs_the_live_phone_path_and_scores_it(tmp_path, monkeypatch):
     assert metrics["matched"] >= 40
     assert metrics["ate"]["rmse"] < 0.05  # 6 s in a textured room
     assert "outputs in" in text and "ATE RMSE" in text  # where they are, and the accuracy
-    assert f"report: {folder / 'report.html'}" in text and (folder / "report.html").exists()
+    assert "report:" + str(folder / "report.html") in "".join(text.split())  # (wrapped)
+    assert (folder / "report.html").exists()

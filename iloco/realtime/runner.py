@@ -99,6 +99,12 @@ class LiveRunner:
 
     # --- lifetime ------------------------------------------------------------------------
     def start(self) -> LiveRunner:
+        if self.mode not in ("imu", "record"):
+            # Compile the front ends' kernels now: with an empty numba cache they would
+            # otherwise take the first seconds of the first session (every frame dropped).
+            from iloco.odometry.warmup import warm_up_front_ends
+
+            log.info("front ends ready in %.1f s", warm_up_front_ends())
         self._thread.start()
         return self
 
