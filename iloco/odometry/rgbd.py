@@ -104,7 +104,10 @@ class RgbdVoConfig:
     #: by ICP's when the two differ by more than ``weak_chi2`` (chi-square, 6 dof, in their
     #: combined covariance). A threshold on the distance from the prediction instead
     #: (an earlier rule) also overruled good vision on the textured room loop.
-    weak_inliers: int = 150
+    #: Measured side by side (60 s VO, ATE room-loop app stamps / textureless): 150 inliers
+    #: 4.31 / 78.6 cm, 100 4.29 / 70.8, 70 4.29 / 67.0, 40 4.29 / 56.2 (3D Scanner App:
+    #: 3.43 cm at 70-150, 3.05 at 40); fewer checks are also cheaper (each is a whole ICP).
+    weak_inliers: int = 40
     weak_chi2: float = 22.5
     #: New keyframe when the inliers fall below this fraction of those of the first frame
     #: tracked against the keyframe (how much of what it could see is still in view) ...
