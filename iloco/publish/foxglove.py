@@ -78,7 +78,7 @@ class FoxgloveSink:
 
         self._fg = fg
         self.context = fg.Context()
-        self.server = fg.start_server(name=name, host=host, port=port, context=self.context)
+        self.server = _start_server(fg, name, host, port, self.context)
         self.host, self.port = host, int(self.server.port)
         ctx = self.context
         self.pose_channel = channels.PoseInFrameChannel("/iloco/pose", context=ctx)
@@ -236,6 +236,20 @@ class FoxgloveSink:
         if self.worker is not None:
             self.worker.close()
         self.server.stop()
+
+
+def _start_server(fg, name: str, host: str, port: int, context, wait_s: float = 2.0):
+    """Start the WebSocket server; while the port is still held by a server being stopped
+    (the previous session's: foxglove-sdk releases it asynchronously), wait for it a moment.
+    A port that stays taken raises as before."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return fg.start_server(name=name, host=host, port=port, context=context)
+        except RuntimeError as err:
+            if port == 0 or "in use" not in str(err) or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.05)
 
 
 def point_cloud(fg, points: np.ndarray, stamp):
