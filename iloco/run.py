@@ -102,13 +102,11 @@ class SlamLoop:
         #: Arrival of an event to its estimate (s), for frames and for IMU samples; and
         #: arrival of a frame to the start of its processing (transport, decoding, queue).
         self.latency: dict[str, list[float]] = {"frame": [], "imu": [], "frame_wait": []}
-        self.keyframes = 0
         #: Estimates per ``info["phase"]`` (the fused mode's warmup, fused, imu) and the
         #: time (s after the first event) of each phase's first estimate.
         self.phases: Counter[str] = Counter()
         self.phase_start: dict[str, float] = {}
         self._t_first: float | None = None
-        self.last: PoseEstimate | None = None
         self.started = time.perf_counter()
 
     def step(self, event: Event, arrival: float | None = None) -> PoseEstimate | None:
@@ -126,7 +124,6 @@ class SlamLoop:
             self.per_event.append(done - t0)
         latency = None
         if estimate is not None:
-            self.last = estimate
             phase = estimate.info.get("phase")
             if phase is not None:
                 self.phases[str(phase)] += 1
@@ -135,7 +132,6 @@ class SlamLoop:
             # not the fused mode's IMU-rate predictions between them.
             if frame or self.mode == "imu":
                 self.states[estimate.state.value] += 1
-                self.keyframes += bool(estimate.keyframe)
                 if estimate.state == TrackingState.LOST:
                     self.lost_times.append(estimate.t)
             if arrival is not None:

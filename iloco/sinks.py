@@ -9,6 +9,7 @@ they log, count and carry on.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -78,8 +79,6 @@ class SinkGroup:
                 self._drop(sink, err)
 
     def _drop(self, sink: Sink, err: Exception) -> None:
-        import logging
-
         name = type(sink).__name__
         self.failures[name] = f"{type(err).__name__}: {err}"
         logging.getLogger("iloco").warning("%s stopped: %s", name, self.failures[name])

@@ -210,18 +210,25 @@ class LiveRunner:
             trajectory = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
         loop.sinks.finish(Finished(trajectory, trajectory, self.reference, {"live": counters}))
 
-    def estimates(
-        self, sessions: int | None = None, timeout: float | None = None
-    ) -> Iterator[PoseEstimate]:
-        """Every estimate of the next ``sessions`` sessions (all, until stopped, when None);
-        ``timeout``: the longest wait for a session to start."""
+    def sessions(
+        self, count: int | None = None, timeout: float | None = None
+    ) -> Iterator[LiveSession]:
+        """The next ``count`` sessions (all, until stopped, when None) as they start;
+        ``timeout``: the longest wait for one to start."""
         done = 0
-        while sessions is None or done < sessions:
+        while count is None or done < count:
             live = self.next_session(timeout)
             if live is None:
                 return
-            yield from self.session_estimates(live)
+            yield live
             done += 1
+
+    def estimates(
+        self, sessions: int | None = None, timeout: float | None = None
+    ) -> Iterator[PoseEstimate]:
+        """Every estimate of the next ``sessions`` sessions (see :meth:`sessions`)."""
+        for live in self.sessions(sessions, timeout):
+            yield from self.session_estimates(live)
 
     def run(
         self,
@@ -233,15 +240,10 @@ class LiveRunner:
         """Serve ``sessions`` sessions (until stopped when None), calling ``on_estimate``
         with each estimate and ``on_result`` as each session ends; their results."""
         first = len(self.results)
-        done = 0
-        while sessions is None or done < sessions:
-            live = self.next_session(timeout)
-            if live is None:
-                break
+        for live in self.sessions(sessions, timeout):
             for estimate in self.session_estimates(live):
                 if on_estimate is not None:
                     on_estimate(estimate)
-            done += 1
             if on_result is not None:
                 on_result(self.results[-1])
         return self.results[first:]

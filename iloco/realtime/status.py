@@ -17,6 +17,7 @@ from collections.abc import Callable
 import numpy as np
 
 from iloco.phone.stats import RateMeter
+from iloco.publish.common import loop_count
 from iloco.sinks import Finished, Update
 from iloco.types import RgbdFrame
 
@@ -93,7 +94,7 @@ class LiveStatus:
                     self._latency.append(update.latency_s)
             odometry = update.odometry
             self.keyframes = _num(odometry, "stats", "keyframes", default=self.keyframes)
-            self.loops = _num(odometry, "graph", "num_loops", default=0)
+            self.loops = loop_count(odometry)
         if self._rich is None and self.say is not None:
             now = time.monotonic()
             if now >= self._next_line:
