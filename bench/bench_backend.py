@@ -5,9 +5,10 @@
    smoother, whose relative estimates build the global pose graph (one iSAM2 update per
    keyframe). Per-minute median and p90 update times, resident memory and factor counts show
    that the smoother's cost stays flat (last minute's median within 1.5x of the first's).
-2. EuRoC V1_01 (145 s of real ADIS16448 IMU, Vicon relative poses with the same noise): bias
-   errors against ``groundtruth_state.csv`` after 30 s, and the drift of the 4.7 s static
-   start. Skipped when ``../shared/data`` is absent.
+2. EuRoC V1_01 (145 s of real ADIS16448 IMU, Vicon relative poses with the same noise, made
+   independently per relative pose or per pose, or exact; the datasheet's IMU figures against
+   the ones measured in flight): bias errors against ``groundtruth_state.csv`` after 30 s, and
+   the drift of the 4.7 s static start. Skipped when ``../shared/data`` is absent.
 
 Prints tables and writes ``bench/results/backend.json``.
 
@@ -27,10 +28,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from iloco.backend.imu_params import EUROC_ADIS16448, SIM_PHONE
+from iloco.backend.imu_params import EUROC_ADIS16448, EUROC_IN_FLIGHT, SIM_PHONE, ImuParams
 from iloco.backend.pose_graph import PoseGraph
-from iloco.backend.smoother import VisualInertialSmoother, pose_covariance
-from iloco.geometry import invert_pose, rotation_from_quat, se3_exp
+from iloco.backend.replay import noisy_relative_poses, read_euroc_state, replay, yaw_bias_bound
+from iloco.backend.smoother import KeyframeState, VisualInertialSmoother, pose_covariance
+from iloco.geometry import invert_pose
 from iloco.sim.imu import synthesize_imu, to_imu_samples
 from iloco.sim.motion import make_motion
 
@@ -57,35 +59,30 @@ def long_run(duration: float, seed: int) -> dict:
     samples = to_imu_samples(rec, "raw")
     sm = VisualInertialSmoother(SIM_PHONE, T_dev_from_cam=T_dc, lag=3.0)
     graph = PoseGraph()
-    rng = np.random.default_rng(seed)
-    cov = pose_covariance(SIGMA_ROT, SIGMA_POS)
     state = sm.initialise(knots[0], T_wd[0], rec.v_world_dev[0])
     graph.add_keyframe(state.index, state.t, state.T_world_from_dev)
     kf = np.arange(0, len(rec) + 1, 10)
-    t_kf, smoother_s, graph_s, rss, factors, pos_err = [], [], [], [], [], []
-    n = 0
-    for a, b in zip(kf[:-1], kf[1:], strict=True):
-        while n < len(samples) and samples[n].t < knots[b] - 1e-9:
-            sm.add_imu(samples[n])
-            n += 1
-        Z = invert_pose(T_wc[a]) @ T_wc[b]
-        Z = Z @ se3_exp(np.concatenate([rng.normal(0, SIGMA_ROT, 3), rng.normal(0, SIGMA_POS, 3)]))
-        t0 = time.perf_counter()
-        state = sm.add_keyframe(knots[b], (Z, cov))
+    relatives = noisy_relative_poses(T_wc[kf], SIGMA_ROT, SIGMA_POS, "relative", seed)
+    graph_s, rss, factors, pos_err = [], [], [], []
+
+    def to_graph(state: KeyframeState) -> None:
         t1 = time.perf_counter()
         T_ij, cov_ij = sm.relative(state.index - 1, state.index)
         graph.add_keyframe(state.index, state.t, state.T_world_from_dev)
         graph.add_odometry(state.index - 1, state.index, T_ij, cov_ij)
         graph.optimise(iterations=1)
-        t2 = time.perf_counter()
-        t_kf.append(knots[b])
-        smoother_s.append(t1 - t0)
-        graph_s.append(t2 - t1)
-        pos_err.append(float(np.linalg.norm(state.T_world_from_dev[:3, 3] - T_wd[b, :3, 3])))
-        if len(t_kf) % 100 == 0:
+        graph_s.append(time.perf_counter() - t1)
+        truth = T_wd[kf[state.index], :3, 3]
+        pos_err.append(float(np.linalg.norm(state.T_world_from_dev[:3, 3] - truth)))
+        if len(graph_s) % 100 == 0:
             rss.append(_rss_mb())
             factors.append(sm.num_factors())
-    t_kf, smoother_s, graph_s = np.array(t_kf), np.array(smoother_s), np.array(graph_s)
+
+    run = replay(
+        sm, samples, knots[kf], list(relatives), pose_covariance(SIGMA_ROT, SIGMA_POS), to_graph
+    )
+    t_kf, smoother_s = knots[kf[1:]], run.update_s
+    graph_s = np.array(graph_s)
     minutes = []
     for m in range(int(np.ceil(duration / 60.0))):
         sel = (t_kf >= 60.0 * m) & (t_kf < 60.0 * (m + 1))
@@ -120,55 +117,48 @@ def long_run(duration: float, seed: int) -> dict:
     }
 
 
-def euroc(folder: Path, t_max: float, sigma_deg: float, sigma_m: float, exact: bool) -> dict:
+def euroc(
+    folder: Path,
+    t_max: float,
+    sigma_deg: float,
+    sigma_m: float,
+    noise: str,
+    params: ImuParams = EUROC_IN_FLIGHT,
+) -> dict:
     """Bias and position errors of the smoother on EuRoC with noisy Vicon relative poses."""
     from iloco.sources.euroc import EurocSource
 
     imu = list(EurocSource(folder).imu_samples())
-    s = np.loadtxt(folder / "groundtruth_state.csv", delimiter=",")
-    t = s[:, 0] * 1e-9
-    T = np.tile(np.eye(4), (s.shape[0], 1, 1))
-    T[:, :3, :3] = rotation_from_quat(np.column_stack([s[:, 5:8], s[:, 4]]))
-    T[:, :3, 3] = s[:, 1:4]
+    gt = read_euroc_state(folder / "groundtruth_state.csv")
     sr, st = np.deg2rad(sigma_deg), sigma_m
-    rng = np.random.default_rng(0)
-    sm = VisualInertialSmoother(EUROC_ADIS16448, lag=3.0)
-    sm.initialise(t[0], T[0], s[0, 8:11], sigma_bias_gyro=0.1, sigma_bias_accel=0.3)
-    kf = np.arange(0, t.shape[0], 2)
-    kf = kf[t[kf] - t[0] <= t_max]
-    rows, n, times = [], 0, []
-    for a, b in zip(kf[:-1], kf[1:], strict=True):
-        while n < len(imu) and imu[n].t < t[b] - 1e-6:
-            sm.add_imu(imu[n])
-            n += 1
-        Z = invert_pose(T[a]) @ T[b]
-        if not exact:
-            Z = Z @ se3_exp(np.concatenate([rng.normal(0, sr, 3), rng.normal(0, st, 3)]))
-        t0 = time.perf_counter()
-        k = sm.add_keyframe(t[b], (Z, pose_covariance(sr, st)))
-        times.append(time.perf_counter() - t0)
-        rows.append(
-            [
-                t[b] - t[0],
-                np.linalg.norm(k.T_world_from_dev[:3, 3] - T[b, :3, 3]),
-                *(k.bias_gyro - s[b, 11:14]),
-                *(k.bias_accel - s[b, 14:17]),
-            ]
-        )
-    r = np.array(rows)
-    late = r[:, 0] > 30.0
+    sm = VisualInertialSmoother(params, lag=3.0)
+    sm.initialise(
+        gt.t[0], gt.T_world_from_body[0], gt.v_world[0], sigma_bias_gyro=0.1, sigma_bias_accel=0.3
+    )
+    kf = np.arange(0, gt.t.shape[0], 2)
+    kf = kf[gt.t[kf] - gt.t[0] <= t_max]
+    Z = noisy_relative_poses(gt.T_world_from_body[kf], sr, st, noise, seed=0)
+    cov = pose_covariance(sr, st) * (2.0 if noise == "absolute" else 1.0)
+    run = replay(sm, imu, gt.t[kf], list(Z), cov)
+    b = kf[1:]
+    t = gt.t[b] - gt.t[0]
+    pos = np.array([s.T_world_from_dev[:3, 3] for s in run.states]) - gt.T_world_from_body[b, :3, 3]
+    bg = np.array([s.bias_gyro for s in run.states]) - gt.bias_gyro[b]
+    ba = np.array([s.bias_accel for s in run.states]) - gt.bias_accel[b]
+    late = t > 30.0
     out = {
-        "relative_noise": {"deg": sigma_deg, "m": sigma_m, "exact": exact},
-        "seconds": float(r[-1, 0]),
-        "position_error_max_m": float(r[:, 1].max()),
-        "update_median_ms": 1e3 * float(np.median(times)),
+        "imu_params": params.name,
+        "relative_noise": {"deg": sigma_deg, "m": sigma_m, "kind": noise},
+        "seconds": float(t[-1]),
+        "position_error_max_m": float(np.linalg.norm(pos, axis=1).max()),
+        "update_median_ms": 1e3 * float(np.median(run.update_s)),
     }
     if late.any():
-        e = r[late]
-        out["gyro_bias_err_max_after_30s"] = np.abs(e[:, 2:5]).max(0).tolist()
-        out["gyro_bias_err_rms_after_30s"] = np.sqrt((e[:, 2:5] ** 2).mean(0)).tolist()
-        out["accel_bias_err_max_after_30s"] = np.abs(e[:, 5:8]).max(0).tolist()
-        out["accel_bias_err_rms_after_30s"] = np.sqrt((e[:, 5:8] ** 2).mean(0)).tolist()
+        out["gyro_bias_err_max_after_30s"] = np.abs(bg[late]).max(0).tolist()
+        out["gyro_bias_err_rms_after_30s"] = np.sqrt((bg[late] ** 2).mean(0)).tolist()
+        out["gyro_x_bound_at_30s"] = float(yaw_bias_bound(sr, 0.1, 30.0))
+        out["accel_bias_err_max_after_30s"] = np.abs(ba[late]).max(0).tolist()
+        out["accel_bias_err_rms_after_30s"] = np.sqrt((ba[late] ** 2).mean(0)).tolist()
     return out
 
 
@@ -178,7 +168,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
-    console = Console()
+    console = Console(width=120)
 
     result = {"long_run": long_run(args.duration, args.seed)}
     lr = result["long_run"]
@@ -206,11 +196,17 @@ def main() -> None:
     folder = data / "euroc-v1_01-micro"
     if folder.is_dir():
         runs = {
-            "full_1cm_0.5deg": euroc(folder, np.inf, 0.5, 0.01, False),
-            "full_2mm_0.1deg": euroc(folder, np.inf, 0.1, 0.002, False),
-            "static_exact": euroc(folder, 4.7, 0.5, 0.01, True),
-            "static_1cm_0.5deg": euroc(folder, 4.7, 0.5, 0.01, False),
-            "static_2mm_0.1deg": euroc(folder, 4.7, 0.1, 0.002, False),
+            "full_exact_datasheet": euroc(folder, np.inf, 0.5, 0.01, "none", EUROC_ADIS16448),
+            "full_exact": euroc(folder, np.inf, 0.5, 0.01, "none"),
+            "full_1cm_0.5deg_relative_datasheet": euroc(
+                folder, np.inf, 0.5, 0.01, "relative", EUROC_ADIS16448
+            ),
+            "full_1cm_0.5deg_relative": euroc(folder, np.inf, 0.5, 0.01, "relative"),
+            "full_1cm_0.5deg_absolute": euroc(folder, np.inf, 0.5, 0.01, "absolute"),
+            "full_2mm_0.1deg_relative": euroc(folder, np.inf, 0.1, 0.002, "relative"),
+            "static_exact": euroc(folder, 4.7, 0.5, 0.01, "none"),
+            "static_1cm_0.5deg_relative": euroc(folder, 4.7, 0.5, 0.01, "relative"),
+            "static_2mm_0.1deg_relative": euroc(folder, 4.7, 0.1, 0.002, "relative"),
         }
         result["euroc"] = runs
         t2 = Table(title="EuRoC V1_01: errors against groundtruth_state.csv after 30 s")

@@ -26,6 +26,9 @@ class TimeOffsetConfig(_Model):
     #: first seconds of motion on, refined as more motion comes; "fixed": ``fixed_s``.
     mode: Literal["auto", "fixed"] = "auto"
     fixed_s: float = 0.0
+    #: Frame stamps put on the camera's steady grid (:class:`iloco.time_offset.FrameClock`)
+    #: before the offset: "auto" when the source stamps at send time (the iLoco app).
+    dejitter: Literal["auto", "on", "off"] = "auto"
     #: The pipeline runs vision only (and buffers the IMU) for at least this long (s) ...
     window_s: float = Field(4.0, gt=0)
     #: ... and until the estimate's standard error is below this (s): the phone must have
@@ -62,10 +65,16 @@ class InitConfig(_Model):
     velocity_window_s: float = Field(0.5, gt=0)
     #: The start is still when the gyro's std is below this (rad/s).
     still_gyro_std: float = 0.02
+    #: A still start's gyro-bias prior: this many standard errors of the window's mean ...
+    still_bias_sigma_factor: float = Field(2.0, gt=0)
+    #: ... and at least this (rad/s).
+    min_sigma_bias_gyro: float = Field(1e-4, gt=0)
 
 
 class SmootherConfig(_Model):
     lag_s: float = Field(3.0, gt=0)
+    #: Gyro-bias prior (rad/s) of a moving start (a still one measures it: see ``init``).
+    sigma_bias_gyro: float = Field(0.05, gt=0)
     kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     #: "auto": from the source (simulator, EuRoC, iPhone); or one of the named IMUs.
     imu: Literal["auto", "sim", "euroc", "iphone"] = "auto"

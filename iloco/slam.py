@@ -13,11 +13,21 @@ then
    rotations and the accelerometer (gravity in the front end's world is
    ``mean(a_vis) - mean(R f)`` over the first second: still or moving, the same formula),
    velocity from a line fitted to the front end's first 0.5 s of positions, the gyro bias
-   from the first second when the phone is still. Gravity-removed input (the iLoco app's
-   ``userAcceleration``) has no gravity to find: the smoother runs with gravity 0 and the
-   world is the first camera's frame (outputs say so in ``world_frame``);
+   from the first second when the phone is still, with a prior as tight as that mean is
+   (about the vertical nothing else measures the bias but vision, whose heading wanders).
+   Gravity-removed input (the iLoco app's ``userAcceleration``) has no gravity to find:
+   the smoother runs with gravity 0 and the world is the first camera's frame (outputs say
+   so in ``world_frame``);
 3. replays the buffered frames and IMU through the smoother and goes on live. The warm-up's
    buffers are dropped then: from here on nothing grows with time but the outputs.
+
+**Frame stamps without their jitter.** A source that stamps frames when it sends them (the
+iLoco app: capture + 20-40 ms) has stamps that jitter by ~4 ms; the camera captures on a
+steady period, so :class:`~iloco.time_offset.FrameClock` puts every stamp on that grid
+(``time_offset.dejitter``) before anything else uses it (the warm-up's first frames, stamped
+before the grid was known, are put on it when fusion starts). The IMU, integrated up to a
+jittered stamp, would otherwise pull each keyframe off the pose vision measured for it
+(room-loop 60 s, app stamps: final ATE 1.60 -> 0.95 cm).
 
 **Time offset, refined.** The estimator keeps running; every ``refine_every_s`` its estimate
 is applied to the frames from then on (in steps of at most ``refine_max_step_s``, so frame
@@ -53,14 +63,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.backend.imu_params import EUROC_ADIS16448, IPHONE, SIM_PHONE, ImuParams
+from iloco.backend.imu_params import EUROC_IN_FLIGHT, IPHONE, SIM_PHONE, ImuParams
 from iloco.backend.live import ImuPropagator
 from iloco.backend.pose_graph import PoseGraph
 from iloco.backend.smoother import VisualInertialSmoother
 from iloco.config import SlamConfig
 from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose, project_to_so3
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
-from iloco.time_offset import TimeOffsetEstimate, TimeOffsetTracker
+from iloco.time_offset import FrameClock, TimeOffsetEstimate, TimeOffsetTracker
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -70,11 +80,15 @@ IMU_TIMES_KEPT = 20000
 
 
 def imu_params_for(name: str, metadata: dict) -> ImuParams:
-    """The IMU noise figures: named, or ("auto") from the source."""
+    """The IMU noise figures: named, or ("auto") from the source.
+
+    EuRoC's are those measured on its flying MAV, not the datasheet's (see
+    :mod:`iloco.backend.imu_params`).
+    """
     if name == "auto":
         source = str(metadata.get("source", "")).lower()
         name = "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
-    return {"sim": SIM_PHONE, "euroc": EUROC_ADIS16448, "iphone": IPHONE}[name]
+    return {"sim": SIM_PHONE, "euroc": EUROC_IN_FLIGHT, "iphone": IPHONE}[name]
 
 
 def dev_from_cam(metadata: dict) -> FloatArray:
@@ -87,8 +101,13 @@ def dev_from_cam(metadata: dict) -> FloatArray:
 
 @dataclass
 class _FrameRecord:
-    stamp: float
+    stamp: float  # as it came (the front end's references name it)
     estimate: PoseEstimate
+    capture: float = np.nan  # the stamp without its jitter (FrameClock), else the stamp
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.capture):
+            self.capture = self.stamp
 
 
 @dataclass
@@ -103,7 +122,7 @@ class _Keyframe:
 
 @dataclass
 class _Fused:
-    stamp: float  # the frame's own stamp: the final offset moves it to capture time
+    stamp: float  # the frame's (de-jittered) stamp: the final offset moves it to capture time
     keyframe: int  # the latest smoother keyframe at or before this frame
     T_world_cam: FloatArray
 
@@ -211,6 +230,11 @@ class Slam:
         self._finished = False
         self._last_offset_try = -np.inf
         self.stats = _Stats()
+        dejitter = self.config.time_offset.dejitter
+        if dejitter == "auto":
+            dejitter = "on" if self.metadata.get("timing") == "send" else "off"
+        #: Frame stamps put back on the camera's steady grid (send-time stamps jitter).
+        self.frame_clock: FrameClock | None = FrameClock() if dejitter == "on" else None
 
     # --- the Odometry protocol ---------------------------------------------------------
     @property
@@ -231,11 +255,12 @@ class Slam:
         est = front.process(event)
         clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
         out = None
+        capture = event.t if self.frame_clock is None else self.frame_clock.capture(event.t)
         if est is not None:
             t_back = time.perf_counter()
-            rec = _FrameRecord(event.t, est)
+            rec = _FrameRecord(event.t, est, capture)
             if self._offset_tracker is not None:
-                self._offset_tracker.add_frame(event.t, est.T_world_from_cam, est.state in TRACKED)
+                self._offset_tracker.add_frame(capture, est.T_world_from_cam, est.state in TRACKED)
             if not self.fusing:
                 self._frames.append(rec)
                 if self._ready_to_fuse(event.t):
@@ -249,7 +274,7 @@ class Slam:
                 out = self._fuse_frame(rec, clock)
                 self._reset_live(out.t, out.T_world_from_cam)
             if out is None:
-                t = event.t - self.config.time_offset.fixed_s
+                t = capture - self.config.time_offset.fixed_s
                 T = est.T_world_from_cam
                 self._online.append((t, T, "warmup"))
                 info = {"phase": "warmup", "front_end_state": est.state.value}
@@ -258,6 +283,13 @@ class Slam:
         clock["total_ms"] = 1e3 * (time.perf_counter() - start)
         self.stats.per_frame.append(clock)
         return out
+
+    def prepare(self, frame: RgbdFrame) -> None:
+        """HOOK (prefetch, :func:`iloco.pipeline.prefetched`): the front end's ``prepare``
+        (the frame made ready ahead, on a worker thread), when it has one."""
+        prepare = getattr(self._front_end(frame), "prepare", None)
+        if prepare is not None:
+            prepare(frame)
 
     def trajectory(self) -> Trajectory:
         """The final (pose-graph) camera trajectory."""
@@ -475,15 +507,19 @@ class Slam:
             self.offset_s += float(np.clip(diff, -cfg.refine_max_step_s, cfg.refine_max_step_s))
             self.offset_history.append((stamp, self.offset_s))
 
-    def _still_window(self) -> FloatArray | None:
-        """The mean gyro over the first ``gravity_window_s`` if the phone was still then."""
+    def _still_window(self) -> tuple[FloatArray, FloatArray] | None:
+        """The mean gyro over the first ``gravity_window_s`` if the phone was still then, and
+        how well that mean knows the bias: ``still_bias_sigma_factor`` x its standard error
+        (the samples' SD over sqrt(count); the factor covers tremor that is not white)."""
         t0 = self._imu_log[0].t
         gyro = np.array(
             [s.gyro for s in self._imu_log if s.t <= t0 + self.config.init.gravity_window_s]
         )
         if len(gyro) < 10 or np.any(gyro.std(axis=0) >= self.config.init.still_gyro_std):
             return None
-        return gyro.mean(axis=0)
+        cfg = self.config.init
+        sigma = cfg.still_bias_sigma_factor * gyro.std(axis=0) / np.sqrt(len(gyro))
+        return gyro.mean(axis=0), np.maximum(sigma, cfg.min_sigma_bias_gyro)
 
     def _start_fusion(self) -> PoseEstimate | None:
         """Initialise the smoother and replay the warm-up through it; the estimate of the
@@ -501,24 +537,28 @@ class Slam:
             self.offset_s = cfg.time_offset.fixed_s
         self.offset_start_s = self.offset_s
         self._last_refine = self._frames[-1].stamp
+        if self.frame_clock is not None:  # the warm-up's first frames came before the grid
+            for rec in self._frames:
+                rec.capture = self.frame_clock.on_grid(rec.stamp)
         d = self.offset_s
         imu_t = np.array([s.t for s in self._imu_log])
         # The first tracked frame with IMU before it starts fusion.
         start = None
         for k, rec in enumerate(self._frames):
-            if rec.estimate.state in TRACKED and rec.stamp - d >= imu_t[0]:
+            if rec.estimate.state in TRACKED and rec.capture - d >= imu_t[0]:
                 start = k
                 break
         if start is None:
             return None
         frames = self._frames[start:]
-        t_c = np.array([r.stamp - d for r in frames])
+        t_c = np.array([r.capture - d for r in frames])
         T_fe = np.array([r.estimate.T_world_from_cam for r in frames])
         ok = np.array([r.estimate.state in TRACKED for r in frames])
         t0 = t_c[0]
         R_fe_dev = T_fe[:, :3, :3] @ self._T_cam_from_dev[:3, :3]
 
-        gyro_bias = self._still_window()
+        still = self._still_window()
+        gyro_bias = None if still is None else still[0]
         info: dict = {"start": "still" if gyro_bias is not None else "moving", "t0": float(t0)}
         # Velocity in the front end's world: a line through its first positions.
         win_v = ok & (t_c <= t0 + cfg.init.velocity_window_s)
@@ -552,7 +592,7 @@ class Slam:
         # Origin at the first fused camera.
         T_world_from_fe[:3, 3] = -R_world_from_fe @ T_fe[0, :3, 3]
         self._T_world_from_fe = T_world_from_fe
-        T_world_dev0 = T_world_from_fe @ T_fe[0] @ self.T_dev_from_cam
+        T_world_dev0 = T_world_from_fe @ T_fe[0] @ self._T_cam_from_dev
         v0 = R_world_from_fe @ v_fe
         info["v0"] = v0.tolist()
         info["gyro_bias"] = (np.zeros(3) if gyro_bias is None else gyro_bias).tolist()
@@ -572,11 +612,14 @@ class Slam:
             v_world=v0,
             bias_gyro=np.zeros(3) if gyro_bias is None else gyro_bias,
             sigma_velocity=0.05 if gyro_bias is not None else 0.2,
+            # A still start knows the gyro bias to the mean's error (about the vertical
+            # nothing else does: without it, vision's slow heading errors become a bias).
+            sigma_bias_gyro=self.config.smoother.sigma_bias_gyro if still is None else still[1],
         )
         first = frames[0]
         self._add_keyframe_record(0, t0, first, state.T_world_from_dev)
         self.graph.add_keyframe(0, t0, state.T_world_from_dev)
-        self._fused.append(_Fused(first.stamp, 0, state.T_world_from_dev @ self.T_dev_from_cam))
+        self._fused.append(_Fused(first.capture, 0, state.T_world_from_dev @ self.T_dev_from_cam))
         # The IMU from the last sample at or before t0 on.
         k0 = max(int(np.searchsorted(imu_t, t0, side="right")) - 1, 0)
         self._imu_queue.extend(self._imu_log[k0:])
@@ -628,7 +671,7 @@ class Slam:
         assert self.smoother is not None and self.offset_s is not None
         sm = self.smoother
         est = rec.estimate
-        t = rec.stamp - self.offset_s
+        t = rec.capture - self.offset_s
         t_start = time.perf_counter()
         while self._imu_queue and self._imu_queue[0].t <= t:
             sm.add_imu(self._imu_queue.popleft())
@@ -689,7 +732,7 @@ class Slam:
                 state_value = "imu prediction"
             clock["smoother_ms"] = 1e3 * (time.perf_counter() - t_start)
         kf_index = self._keyframes[-1].index
-        self._fused.append(_Fused(rec.stamp, kf_index, T_world_cam))
+        self._fused.append(_Fused(rec.capture, kf_index, T_world_cam))
         info = {"phase": "fused", "pose_from": state_value, "front_end_state": est.state.value}
         out = PoseEstimate(t, T_world_cam, est.state, keyframe=is_kf, info=info)
         if not replay:

@@ -294,3 +294,131 @@ def estimate_time_offset(
             j = k - len(it)
             tracker.add_frame(ft[j], R[j], bool(ok[j]))
     return tracker.estimate()
+
+
+def grid_period(stamps: ArrayLike, rel_search: float = 0.15, steps: int = 601):
+    """(period, phase) of the regular grid that jittered stamps come from, or None.
+
+    Each candidate period (around the median difference) wraps the stamps onto a circle; the
+    grid's is where they bunch most (the largest mean resultant), whatever the jitter (up to
+    about half a period either way) and however many frames were dropped. ``phase``: the
+    grid's offset from the first stamp, in ``(-period / 2, period / 2]``.
+    """
+    st = np.asarray(stamps, dtype=float)
+    if st.ndim != 1 or st.size < 3:
+        return None
+    d = np.diff(st)
+    p0 = float(np.median(d))
+    if not p0 > 0:
+        return None
+    x = st - st[0]
+    periods = p0 * np.linspace(1.0 - rel_search, 1.0 + rel_search, steps)
+    z = np.exp(2j * np.pi * x[None, :] / periods[:, None]).mean(axis=1)
+    k = int(np.argmax(np.abs(z)))
+    period = float(periods[k])
+    phase = float(np.angle(z[k]) / (2 * np.pi) * period)
+    return period, phase
+
+
+class FrameClock:
+    """Capture times of a steady camera from stamps that jitter: the stamps' regular grid.
+
+    The app stamps video when it sends it: capture + a delay that varies from frame to frame
+    (the simulator's: 20-40 ms, SD 4 ms). The camera captures on a steady period, so the
+    stamps lie on a line ``phase + n * period`` (``n``: the frame's slot, gaps for dropped
+    frames) plus that jitter; the line, fitted by least squares with exponential forgetting
+    (``memory`` frames, so a slowly drifting clock is followed), gives each frame's stamp
+    without its jitter (the mean delay stays: the time offset takes it out). At 1 rad/s a
+    4 ms error is 0.23 deg of attitude and 4 mm of position at 1 m/s, which the IMU,
+    integrated to the jittered stamp, would otherwise fight.
+
+    Causal: a frame's time uses the stamps up to it. The first ``warmup`` frames, and any
+    frame more than ``max_jump`` periods off the line (a new clock, a stall), pass through
+    unchanged; ``max_jump`` such frames in a row restart the fit.
+    """
+
+    def __init__(self, memory: float = 300.0, warmup: int = 60, max_jump: float = 0.45) -> None:
+        if not memory > 1 or warmup < 3 or not 0 < max_jump < 0.5:
+            raise ValueError(f"bad FrameClock settings: {memory}, {warmup}, {max_jump}")
+        self.forget = 1.0 - 1.0 / float(memory)
+        self.warmup = int(warmup)
+        self.max_jump = float(max_jump)
+        self.reset()
+
+    def reset(self) -> None:
+        self._stamps: list[float] = []  # the warm-up's
+        self._sums = np.zeros(5)  # w, w n, w n^2, w s, w n s (s relative to _s0)
+        self._s0 = 0.0
+        self._n = 0
+        self._period = 0.0
+        self._off = 0  # consecutive frames off the line
+        self.restarts = 0
+
+    @property
+    def period(self) -> float | None:
+        """The fitted frame period (s), once known."""
+        return self._period if self._period > 0 else None
+
+    def _fit(self) -> tuple[float, float]:
+        w, wn, wnn, ws, wns = self._sums
+        det = w * wnn - wn * wn
+        period = (w * wns - wn * ws) / det
+        phase = (ws - period * wn) / w
+        return phase, period
+
+    def _add(self, n: int, s: float) -> None:
+        self._sums *= self.forget
+        self._sums += (1.0, n, n * n, s - self._s0, n * (s - self._s0))
+
+    def on_grid(self, stamp: float) -> float:
+        """An earlier stamp put on the current grid (its nearest slot), without updating it;
+        the stamp itself while there is no grid or it is too far off the line."""
+        if self._period <= 0:
+            return float(stamp)
+        phase, period = self._fit()
+        rel = float(stamp) - self._s0 - phase
+        n = round(rel / period)
+        if abs(rel - n * period) > self.max_jump * period:
+            return float(stamp)
+        return self._s0 + phase + n * period
+
+    def capture(self, stamp: float) -> float:
+        """This frame's stamp on the grid (or as it came, while the grid is not known)."""
+        s = float(stamp)
+        if self._period <= 0:
+            self._stamps.append(s)
+            if len(self._stamps) < self.warmup:
+                return s
+            st = np.asarray(self._stamps)
+            found = grid_period(st)
+            if found is None:
+                self._stamps = self._stamps[-1:]
+                return s
+            period, phase = found
+            self._s0 = float(st[0])
+            slots = np.round((st - self._s0 - phase) / period).astype(int)
+            A = np.column_stack([np.ones_like(st), slots])
+            (phase, period), *_ = np.linalg.lstsq(A, st - self._s0, rcond=None)
+            slots -= slots[0]
+            for n, x in zip(slots, st, strict=True):
+                self._add(int(n), float(x))
+            self._n = int(slots[-1])
+            self._stamps = []
+            phase, self._period = self._fit()
+            return self._s0 + phase + self._n * self._period
+        phase, period = self._fit()
+        rel = s - self._s0 - phase
+        n = max(int(np.round(rel / period)), self._n + 1)
+        if abs(rel - n * period) > self.max_jump * period:
+            self._off += 1
+            if self._off >= 3:  # not jitter: a new clock or a stall; start again
+                self.reset()
+                self.restarts += 1
+                self._stamps = [s]
+            return s
+        self._off = 0
+        self._add(n, s)
+        self._n = n
+        self._period = period
+        phase, period = self._fit()
+        return self._s0 + phase + n * period

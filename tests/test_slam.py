@@ -129,3 +129,44 @@ def test_nothing_but_the_outputs_grows(room_loop_app):
     tracker = slam._offset_tracker
     assert len(tracker._imu_t) <= 2 * tracker._keep_s * 100 + 2
     assert len(tracker._frames) + len(tracker._pending) < 30
+
+
+def _drift_from_first_pose(reference: Trajectory, estimate: Trajectory) -> np.ndarray:
+    """Position errors (m) after putting the estimate's first pose on the reference's."""
+    from iloco.eval.associate import matched_pair
+
+    ref, est = matched_pair(reference, estimate)
+    A = ref.poses[0] @ np.linalg.inv(est.poses[0])
+    p = np.einsum("ij,nj->ni", A[:3, :3], est.poses[:, :3, 3]) + A[:3, 3]
+    return np.linalg.norm(p - ref.poses[:, :3, 3], axis=1)
+
+
+def test_euroc_static_start_drifts_under_5_mm(shared_data):
+    """The 95 EuRoC images (4.7 s, the MAV standing with its rotors on: the platform moves
+    2.3 mm): stereo-depth VO and the real IMU, fused from 1 s on (the offset is known, the
+    stamps are capture times). Measured: online 2.2 mm, final 2.6 mm at most. The camera's
+    extrinsics are not a symmetric rotation here, unlike the iPhone's, so this also checks
+    that the start attitude uses T_cam_from_dev (with T_dev_from_cam it fell 150 m)."""
+    from iloco.sources.euroc import EurocSource
+
+    source = EurocSource(shared_data("euroc-v1_01-micro"))
+    config = SlamConfig.model_validate({"time_offset": {"mode": "fixed"}})
+    slam = Slam(config, metadata=source.metadata)
+    last_frame = None
+    for event in source.events():  # the images, and the IMU until just after the last one
+        if not hasattr(event, "gyro"):
+            last_frame = event.t
+        elif last_frame is not None and event.t > last_frame + 0.2:
+            break
+        slam.process(event)
+    slam.finish()
+    assert slam.stats.frames == 95
+    ref = source.reference()
+    for traj in (slam.online_trajectory(), slam.final_trajectory()):
+        assert len(traj) == 95
+        assert _drift_from_first_pose(ref, traj).max() < 0.005
+    final = slam.final_trajectory()
+    assert final.meta["kind"].startswith("final")
+    up = final.poses[0, :3, :3] @ slam._T_cam_from_dev[:3, :3]  # world from device
+    f = np.mean([s.accel for s in list(source.imu_samples())[:200]], axis=0)
+    assert np.rad2deg(np.arccos((up @ f)[2] / np.linalg.norm(f))) < 2.0  # gravity is down

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from iloco.geometry import R_CAM_FROM_DEV, so3_exp
-from iloco.time_offset import TimeOffsetTracker, estimate_time_offset
+from iloco.time_offset import FrameClock, TimeOffsetTracker, estimate_time_offset, grid_period
 
 
 def _rate(t):
@@ -139,3 +139,47 @@ def test_online_estimates_improve_and_memory_stays_bounded():
     assert max(sizes) < 1000  # 24 s of IMU would be 2400
     assert errors[4] < 3e-3 and errors[20] < 1e-3
     assert tracker.pairs > 600
+
+
+def _jittered_stamps(seed: int, n: int = 1500, drop: float = 0.05, rate: float = 30.0):
+    rng = np.random.default_rng(seed)
+    capture = 100.0 + np.arange(n) / rate
+    capture = capture[rng.random(n) > drop]
+    return capture, capture + rng.uniform(0.02, 0.04, capture.size)  # the sim's send delays
+
+
+def test_grid_period_finds_the_camera_rate_through_jitter_and_drops() -> None:
+    capture, stamps = _jittered_stamps(1, n=60)
+    period, phase = grid_period(stamps)
+    assert abs(period - 1 / 30) < 1e-4  # 60 jittered stamps; the clock refines it
+    grid = stamps[0] + phase + np.round((stamps - stamps[0] - phase) / period) * period
+    assert np.std(grid - capture) < 2e-3
+    assert grid_period([1.0, 1.0]) is None
+
+
+def test_frame_clock_removes_send_jitter() -> None:
+    """Uniform 20-40 ms delays (SD 5.8 ms) and 5 % dropped frames: after the 60-frame
+    warm-up the grid's stamps are within 0.7 ms (SD) of capture + the mean delay."""
+    for seed in range(3):
+        capture, stamps = _jittered_stamps(seed)
+        clock = FrameClock()
+        out = np.array([clock.capture(s) for s in stamps])
+        err = out - capture - 0.03
+        assert np.std(err[60:]) < 7e-4 and np.abs(err[60:]).max() < 5e-3
+        assert np.all(np.diff(out[60:]) > 0)
+        assert abs(clock.period - 1 / 30) < 1e-5 and clock.restarts == 0
+        late = np.array([clock.on_grid(s) for s in stamps[:60]]) - capture[:60] - 0.03
+        assert np.abs(late).max() < 3e-3  # the warm-up's stamps put on the grid afterwards
+    np.testing.assert_allclose(out[:59], stamps[:59])  # causal: raw until the grid is known
+
+
+def test_frame_clock_restarts_on_a_new_clock() -> None:
+    capture, stamps = _jittered_stamps(4, n=400, drop=0.0)
+    stamps[200:] += 15.5 / 30  # a stall: the stream resumes half a second later, off the grid
+    capture[200:] += 15.5 / 30
+    clock = FrameClock()
+    out = np.array([clock.capture(s) for s in stamps])
+    assert clock.restarts == 1
+    err = out - capture - 0.03
+    assert np.std(err[300:]) < 7e-4  # a new grid after the new warm-up
+    assert np.all(np.diff(out) > 0)

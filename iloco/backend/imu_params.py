@@ -6,7 +6,18 @@ bias walks by ``dt`` itself): white noise in rad/s/sqrt(Hz) and m/s^2/sqrt(Hz), 
 walks in rad/s^2/sqrt(Hz) and m/s^3/sqrt(Hz).
 
 **EuRoC** (``EUROC_ADIS16448``): the ADIS16448 figures EuRoC documents for its VI-sensor, as
-they are; the dataset's IMU is a tactical-grade part and the figures fit it.
+they are: the part on a bench. **On the MAV** (``EUROC_IN_FLIGHT``) the rotors shake it far
+beyond them: the white noise measured on V1_01's own samples (:func:`white_noise_density`, second
+differences at 200 Hz, which cancel the flight's smooth motion) is, per axis, gyro
+1.1/3.9/2.1e-3 rad/s/sqrt(Hz) and accelerometer 0.096/0.044/0.071 m/s^2/sqrt(Hz) over 30-60 s
+(7-23x and 22-48x the datasheet; 0.7/1.7/0.7e-3 and 0.035/0.015/0.014 already while it stands with
+its rotors running). Vibration at tens of Hz is motion that 10 Hz keyframes cannot follow, so
+for the preintegration it is noise. ``groundtruth_state.csv``'s biases move faster than the
+datasheet's walks too: increments over 0.5-10 s give 2-9e-5 rad/s^2/sqrt(Hz) and
+0.007-0.02 m/s^3/sqrt(Hz). With the datasheet figures the smoother trusts a shaking
+accelerometer to 2e-3 and bends its rotations to explain it: from *exact* relative poses
+(claiming 1 cm, 0.5 deg) the gyro bias about the vertical ends 0.008 rad/s off; with the
+measured figures 0.0006.
 
 **Simulator** (``SIM_PHONE``): what :class:`iloco.sim.imu.ImuNoise` draws, twice EuRoC's; the
 simulation has no unmodelled effects, so the estimator may use exactly the truth.
@@ -34,8 +45,27 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from iloco.geometry import STANDARD_GRAVITY
+
+FloatArray = NDArray[np.float64]
+
+
+def white_noise_density(values: ArrayLike, rate: float) -> FloatArray:
+    """Per-axis white-noise density of samples at ``rate`` Hz, motion left out.
+
+    The second difference ``x[k] - 2 x[k+1] + x[k+2]`` cancels any motion that is smooth over
+    three samples and has variance ``6 sigma^2`` for white noise of ``sigma`` per sample; the
+    density is ``sigma / sqrt(rate)``.
+    """
+    x = np.asarray(values, dtype=float)
+    if x.ndim != 2 or x.shape[0] < 3:
+        raise ValueError(f"need (N>=3, axes) samples, got {x.shape}")
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate}")
+    second = x[:-2] - 2.0 * x[1:-1] + x[2:]
+    return np.sqrt(np.mean(second**2, axis=0) / 6.0) / np.sqrt(rate)
 
 
 @dataclass(frozen=True)
@@ -97,6 +127,15 @@ EUROC_ADIS16448 = ImuParams(
     gyro_bias_walk=1.9393e-5,
     accel_noise=2.0e-3,
     accel_bias_walk=3.0e-3,
+)
+
+#: EuRoC's ADIS16448 as it flies (V1_01's own samples and ground-truth biases; module docstring).
+EUROC_IN_FLIGHT = ImuParams(
+    "EuRoC ADIS16448 in flight (measured)",
+    gyro_noise=3.0e-3,
+    gyro_bias_walk=4.0e-5,
+    accel_noise=8.0e-2,
+    accel_bias_walk=1.5e-2,
 )
 
 #: The simulator's phone (:class:`iloco.sim.imu.ImuNoise`): twice EuRoC's, no inflation.

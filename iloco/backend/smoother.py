@@ -185,13 +185,14 @@ class VisualInertialSmoother:
         sigma_rotation: float = 1e-3,
         sigma_position: float = 1e-3,
         sigma_velocity: float = 0.1,
-        sigma_bias_gyro: float = 0.05,
-        sigma_bias_accel: float = 0.2,
+        sigma_bias_gyro: ArrayLike = 0.05,
+        sigma_bias_accel: ArrayLike = 0.2,
     ) -> KeyframeState:
         """Keyframe 0 at ``t`` with priors: the world is wherever this pose puts it.
 
         The bias sigmas should cover the part's zero offsets (a phone's gyro: ~0.01 rad/s,
-        accelerometer: ~0.4 m/s^2); the velocity's, how still the start is.
+        accelerometer: ~0.4 m/s^2), or what a still start measured (per axis); the
+        velocity's, how still the start is.
         """
         if self.initialised:
             raise RuntimeError("the smoother is already initialised")
@@ -209,7 +210,12 @@ class VisualInertialSmoother:
             gtsam.PriorFactorVector(V(0), v, gtsam.noiseModel.Isotropic.Sigma(3, sigma_velocity))
         )
         prior_bias = gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([sigma_bias_accel] * 3 + [sigma_bias_gyro] * 3)
+            np.concatenate(
+                [
+                    np.broadcast_to(np.asarray(sigma_bias_accel, dtype=float), 3),
+                    np.broadcast_to(np.asarray(sigma_bias_gyro, dtype=float), 3),
+                ]
+            )
         )
         graph.add(gtsam.PriorFactorConstantBias(B(0), bias, prior_bias))
         values = gtsam.Values()

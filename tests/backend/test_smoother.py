@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from iloco.backend.imu_params import EUROC_ADIS16448, SIM_PHONE
+from iloco.backend.replay import noisy_relative_poses, replay
 from iloco.backend.smoother import VisualInertialSmoother, pose_covariance
 from iloco.geometry import invert_pose, rotation_angle, se3_exp
 from iloco.sim.imu import ImuNoise, synthesize_imu, to_imu_samples
@@ -69,22 +70,21 @@ def _run(
         kernel=kernel,
     )
     sr, st = (SIGMA_ROT, SIGMA_POS) if rel_noise else (1e-4, 1e-4)
-    cov = pose_covariance(sr, st)
-    rng = np.random.default_rng(seed)
     kf = np.arange(0, len(rec) + 1, EVERY)
+    kind_of_noise = "relative" if rel_noise and not exact_poses else "none"
+    relatives: list[np.ndarray | None] = list(
+        noisy_relative_poses(T_wc[kf], sr, st, kind_of_noise, seed)
+    )
+    if outlier_at is not None:
+        relatives[outlier_at - 1] = relatives[outlier_at - 1] @ se3_exp(
+            [0.0, 0.3, 0.0, 0.5, 0.0, -0.3]
+        )  # 17 deg and 58 cm off
+    if blackout is not None:
+        for k in range(len(relatives)):
+            if blackout[0] < knots[kf[k + 1]] <= blackout[1]:
+                relatives[k] = None
     states = [sm.initialise(knots[0], T_wd[0], rec.v_world_dev[0])]
-    n = 0
-    for a, b in zip(kf[:-1], kf[1:], strict=True):
-        while n < len(samples) and samples[n].t < knots[b] - 1e-9:
-            sm.add_imu(samples[n])
-            n += 1
-        Z = invert_pose(T_wc[a]) @ T_wc[b]
-        if rel_noise and not exact_poses:
-            Z = Z @ se3_exp(np.concatenate([rng.normal(0, sr, 3), rng.normal(0, st, 3)]))
-        if outlier_at is not None and len(states) == outlier_at:
-            Z = Z @ se3_exp([0.0, 0.3, 0.0, 0.5, 0.0, -0.3])  # 17 deg and 58 cm off
-        silent = blackout is not None and blackout[0] < knots[b] <= blackout[1]
-        states.append(sm.add_keyframe(knots[b], None if silent else (Z, cov)))
+    states += replay(sm, samples, knots[kf], relatives, pose_covariance(sr, st)).states
     idx = np.minimum(kf, len(rec) - 1)
     return Run(
         t=knots[kf],
