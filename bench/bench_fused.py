@@ -8,6 +8,10 @@
 2. ``iphone-stray-16s`` (real LiDAR depth and iPhone IMU, moving start, no colour): fused
    (ICP + IMU) against ICP alone, both against ARKit. Skipped when the shared data is absent.
 
+Reading and frame preparation run on worker threads ahead of the tracker, as in ``iloco run``
+(:func:`iloco.pipeline.prefetched`); the CPU time of each thread is reported beside the wall
+time (a shared machine's load shows in the wall time, much less in the CPU time).
+
 Prints a table and writes ``bench/results/fused.json``.
 
     python bench/bench_fused.py                  # 60 s of simulation
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -25,6 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from iloco.eval import evaluate
+from iloco.pipeline import PrefetchStats, prefetched
 from iloco.slam import Slam
 from iloco.sources.registry import open_source
 
@@ -52,18 +58,32 @@ def _back_end_share(slam: Slam) -> dict:
     }
 
 
-def run(source) -> tuple[Slam, float]:
+def run(source, prefetch: bool = True) -> tuple[Slam, float, dict]:
+    """The whole source through Slam as ``iloco run`` does it (reading and frame preparation
+    on worker threads ahead of the tracker unless ``prefetch`` is off); wall time and CPU."""
     slam = Slam(metadata=source.metadata)
-    start = time.perf_counter()
-    for event in source.events():
+    stats = PrefetchStats()
+    start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
+    events = source.events()
+    if prefetch:
+        events = prefetched(events, slam.prepare, stats=stats, separate_reader=True)
+    for event in events:
         slam.process(event)
     slam.finish()
-    return slam, time.perf_counter() - start
+    wall = time.perf_counter() - start
+    cpu = {
+        "cpu_s": time.process_time() - cpu0,
+        "main_thread_cpu_s": time.thread_time() - main0,
+        "prepare_thread_cpu_s": stats.worker_cpu_s,
+        "read_thread_cpu_s": stats.reader_cpu_s,
+        "load_1min": os.getloadavg()[0],
+    }
+    return slam, wall, cpu
 
 
 def simulated(duration: float) -> dict:
     src = open_source("sim:room-loop", duration=duration, timing="app")
-    slam, wall = run(src)
+    slam, wall, cpu = run(src)
     ref = src.reference()
     vo = slam._front.trajectory()
     truth = src.metadata["camera_imu_offset_s"]
@@ -78,6 +98,7 @@ def simulated(duration: float) -> dict:
         "time_offset_refined_s": slam.time_offset_refined.offset_s,
         "wall_s": wall,
         "real_time_factor": duration / wall,
+        **cpu,
         **_back_end_share(slam),
         "summary": slam.summary(),
         "stages_ms": slam.timings()["stages_ms"],
@@ -91,7 +112,7 @@ def stray() -> dict | None:
     if not folder.exists():
         return None
     src = open_source(folder)
-    slam, wall = run(src)
+    slam, wall, cpu = run(src)
     ref = src.reference()
     icp = slam._front.trajectory()
     out = {
@@ -104,6 +125,7 @@ def stray() -> dict | None:
         "time_offset_refined_s": slam.time_offset_refined.offset_s,
         "wall_s": wall,
         "real_time_factor": float(ref.timestamps[-1] - ref.timestamps[0]) / wall,
+        **cpu,
         **_back_end_share(slam),
         "summary": slam.summary(),
         "stages_ms": slam.timings()["stages_ms"],
@@ -123,6 +145,7 @@ def main() -> None:
         results.append(real)
     table = Table(title="fused vs front end alone (ATE RMSE, SE(3)-aligned)")
     cols = ("session", "front end", "fused final", "fused online", "ratio", "offset", "speed")
+    cols += ("CPU",)
     for col in cols:
         table.add_column(col)
     for r in results:
@@ -139,6 +162,9 @@ def main() -> None:
             f"{r['ratio_final_to_front_end']:.2f}x",
             offset,
             f"{r['real_time_factor']:.2f}x real time, back end {100 * r['back_end_share']:.0f} %",
+            f"{r['cpu_s']:.1f} s (threads: track {r['main_thread_cpu_s']:.1f}, prepare"
+            f" {r['prepare_thread_cpu_s']:.1f}, read {r['read_thread_cpu_s']:.1f}),"
+            f" load {r['load_1min']:.1f}",
         )
     Console().print(table)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,7 @@ import importlib
 import json
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +25,7 @@ import numpy as np
 
 from iloco.eval import Evaluation, evaluate
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.pipeline import prefetched
 from iloco.sinks import Finished, Sink, SinkGroup, Update
 from iloco.sources.base import Source
 from iloco.trajectory_io import write_kitti, write_tum
@@ -219,22 +220,32 @@ def run_source(
     reference: Trajectory | None = None,
     config=None,
     sinks: list[Sink] | None = None,
+    prefetch: bool = True,
 ) -> RunResult:
     """Run ``mode``'s front end over every event of ``source``; write the outputs.
 
     ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
     ``config``: the fused mode's :class:`iloco.config.SlamConfig`; ``sinks`` watch every step
     (viewers, publishers). Offline, nothing is dropped: every event is processed in turn.
+    ``prefetch``: read the source and prepare each frame (decoding, ORB) on a worker thread
+    ahead of the tracker (:func:`iloco.pipeline.prefetched`): the same estimates, on two cores.
     """
     odometry = front_end or make_front_end(mode, source.metadata, config)
     loop = SlamLoop(odometry, mode, sinks)
-    for event in source.events():
+    for event in _events(source, odometry, prefetch):
         loop.step(event)
         if progress is not None:
             progress(event.t)
     if reference is None:
         reference = source.reference()
     return loop.finish(out_dir, source.name, source.metadata, reference)
+
+
+def _events(source: Source, odometry: Odometry, prefetch: bool) -> Iterator[Event]:
+    """The source's events, read and prepared ahead on a worker thread when asked for."""
+    if not prefetch:
+        return iter(source.events())
+    return prefetched(source.events(), getattr(odometry, "prepare", None), separate_reader=True)
 
 
 def _write_fused_outputs(odometry: Odometry, out: Path) -> dict:

@@ -19,6 +19,8 @@ from iloco.odometry.normals import jit_cached
 
 #: FLANN's index kind for binary descriptors (locality-sensitive hashing).
 _FLANN_INDEX_LSH = 6
+#: The seed of every LSH index's hash tables (any fixed value: the same tables every time).
+_LSH_SEED = 0x7FFFFFFF
 
 
 @dataclass(frozen=True)
@@ -191,6 +193,10 @@ class LshIndex:
         )
         if len(self.descriptors):
             self._matcher.add([self.descriptors])
+            # FLANN draws its hash functions from OpenCV's default generator, whose state is
+            # per thread and moves on with every index: seeded here, the tables (so the
+            # matches) depend on the descriptors only, not on what ran before, or where.
+            cv2.setRNGSeed(_LSH_SEED)
             self._matcher.train()
 
     def __len__(self) -> int:

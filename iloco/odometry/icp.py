@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from iloco.geometry import invert_pose, project_to_so3, rotation_angle, se3_exp, se3_log
 from iloco.odometry.base import PoseEstimate, TrackingState
 from iloco.odometry.normals import DEFAULT_CONFIDENCE_WEIGHTS, DepthPyramid, build_pyramid
+from iloco.pipeline.prefetch import PreparedFrames
 from iloco.types import Event, Intrinsics, RgbdFrame, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -48,11 +49,12 @@ _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
 def _jit(fn):
-    """``numba.njit``, cached on disk when some cache location is writable."""
+    """``numba.njit``, cached on disk when some cache location is writable; without the GIL
+    (``nogil``), so that a worker thread's depth pyramid runs beside the tracking."""
     try:
-        return numba.njit(cache=True, fastmath=_FASTMATH)(fn)
+        return numba.njit(cache=True, fastmath=_FASTMATH, nogil=True)(fn)
     except RuntimeError:  # no writable cache location (read-only install)
-        return numba.njit(fastmath=_FASTMATH)(fn)
+        return numba.njit(fastmath=_FASTMATH, nogil=True)(fn)
 
 
 @dataclass(frozen=True)
@@ -481,6 +483,17 @@ class DepthIcpOdometry:
         self.counts = {"frames": 0, "processed": 0, "skipped": 0, "no_depth": 0}
         self.counts.update(lost=0, degenerate=0, keyframes=0)
         self._lost = False
+        #: Depth pyramids built ahead by :meth:`prepare` (a worker thread).
+        self._prepared: PreparedFrames[DepthPyramid] = PreparedFrames()
+
+    def prepare(self, frame: RgbdFrame) -> None:
+        """HOOK (prefetch, :func:`iloco.pipeline.prefetched`): build ``frame``'s depth pyramid
+        ahead, on a worker thread while the frame before is aligned (it depends on the frame
+        and the configuration only: the estimates are the same with or without it)."""
+        if frame.depth is not None:
+            cfg = self.config.icp
+            pyr = prepare(frame.depth, frame.depth_intrinsics, frame.confidence, cfg)
+            self._prepared.put(frame, pyr)
 
     # The velocity (body twist per second) from the poses of the last ``velocity_window`` s.
     def _predict(self, t: float) -> FloatArray:
@@ -525,7 +538,9 @@ class DepthIcpOdometry:
             self.counts["skipped"] += 1
             return None
         start = time.perf_counter()
-        pyr = prepare(event.depth, event.depth_intrinsics, event.confidence, cfg.icp)
+        pyr = self._prepared.take(event)
+        if pyr is None:
+            pyr = prepare(event.depth, event.depth_intrinsics, event.confidence, cfg.icp)
         self.counts["processed"] += 1
         if self._kf is None:
             self._kf = (event.t, pyr, self._T0.copy())

@@ -26,11 +26,12 @@ DEFAULT_CONFIDENCE_WEIGHTS = (0.0, 0.3, 1.0)
 
 def jit_cached(fn):
     """``numba.njit``, cached on disk when some cache location is writable (the odometry's
-    kernels share it)."""
+    kernels share it). Without the GIL (``nogil``), so that a frame prepared on a worker
+    thread (:func:`iloco.pipeline.prefetched`) runs beside the tracking of the one before."""
     try:
-        return numba.njit(cache=True)(fn)
+        return numba.njit(cache=True, nogil=True)(fn)
     except RuntimeError:  # no writable cache location (read-only install)
-        return numba.njit()(fn)
+        return numba.njit(nogil=True)(fn)
 
 
 @dataclass(frozen=True, eq=False)

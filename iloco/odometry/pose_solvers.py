@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from iloco.geometry import invert_pose, se3_exp, se3_log, so3_log
+from iloco.odometry.normals import jit_cached
 
 FloatArray = NDArray[np.float64]
 
@@ -261,6 +262,92 @@ def _jacobians(Pc: FloatArray, fx: float, fy: float) -> tuple[FloatArray, FloatA
     return Ju, Jv, Jd
 
 
+def _rms_px(e_px: FloatArray, psig: FloatArray, front: NDArray[np.bool_]) -> float:
+    """RMS pixel error (unwhitened) of the points in front of the camera."""
+    if not front.any():
+        return float("inf")
+    return float(np.sqrt(np.mean((e_px * psig)[front] ** 2)))
+
+
+@jit_cached
+def _refine_terms(
+    R, t, X, x, d0, has_d, psig, dsig, fx, fy, cx, cy, huber, mode, chi, e_px, r_d, front, H, g
+):
+    """One pass over the points for :func:`refine_pose`: whitened pixel errors ``e_px``,
+    depth residuals ``r_d``, ``front``; the normal equations ``H``, ``g`` (Jacobians as in
+    :func:`_jacobians`) with Huber weights (mode 0) or 0/1 inlier weights within ``chi``
+    (mode 1); returns the robust cost (a point behind the camera costs as an error of 1e3)."""
+    H[:] = 0.0
+    g[:] = 0.0
+    cost = 0.0
+    ju = np.empty(6)
+    jv = np.empty(6)
+    for i in range(X.shape[0]):
+        px = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        py = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        pz = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        ok = pz > 1e-6
+        front[i] = ok
+        z = pz if ok else 1.0
+        ru = (fx * px / z + cx - x[i, 0]) / psig[i]
+        rv = (fy * py / z + cy - x[i, 1]) / psig[i]
+        e = np.sqrt(ru * ru + rv * rv)
+        e_px[i] = e
+        rd = (pz - d0[i]) / dsig[i] if has_d[i] else 0.0
+        r_d[i] = rd
+        ep = e if ok else 1e3
+        cost += 0.5 * ep * ep if ep <= huber else huber * (ep - 0.5 * huber)
+        ad = abs(rd)
+        if has_d[i] and ok:
+            cost += 0.5 * ad * ad if ad <= huber else huber * (ad - 0.5 * huber)
+        if not ok:
+            continue
+        if mode == 0:
+            w = 1.0 if e <= huber else huber / max(e, 1e-12)
+            wd = (1.0 if ad <= huber else huber / max(ad, 1e-12)) if has_d[i] else 0.0
+        else:
+            w = 1.0 if e < chi else 0.0
+            wd = 1.0 if (w > 0.0 and has_d[i] and ad < chi) else 0.0
+        iz = 1.0 / pz
+        xz = px * iz
+        yz = py * iz
+        s = 1.0 / psig[i]
+        ju[0] = -fx * xz * yz * s
+        ju[1] = fx * (1.0 + xz * xz) * s
+        ju[2] = -fx * yz * s
+        ju[3] = fx * iz * s
+        ju[4] = 0.0
+        ju[5] = -fx * xz * iz * s
+        jv[0] = -fy * (1.0 + yz * yz) * s
+        jv[1] = fy * xz * yz * s
+        jv[2] = fy * xz * s
+        jv[3] = 0.0
+        jv[4] = fy * iz * s
+        jv[5] = -fy * yz * iz * s
+        for a in range(6):
+            g[a] += w * (ju[a] * ru + jv[a] * rv)
+            for b in range(a, 6):
+                H[a, b] += w * (ju[a] * ju[b] + jv[a] * jv[b])
+        if wd > 0.0:
+            sd = 1.0 / dsig[i]
+            jd0 = py * sd
+            jd1 = -px * sd
+            jd5 = sd
+            g[0] += wd * jd0 * rd
+            g[1] += wd * jd1 * rd
+            g[5] += wd * jd5 * rd
+            H[0, 0] += wd * jd0 * jd0
+            H[0, 1] += wd * jd0 * jd1
+            H[0, 5] += wd * jd0 * jd5
+            H[1, 1] += wd * jd1 * jd1
+            H[1, 5] += wd * jd1 * jd5
+            H[5, 5] += wd * jd5 * jd5
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return cost
+
+
 def refine_pose(
     T_cam_from_ref: ArrayLike,
     points: ArrayLike,
@@ -297,53 +384,39 @@ def refine_pose(
     dsig = np.broadcast_to(np.asarray(depth_sigma, dtype=float), (n,))
     psig = np.broadcast_to(np.asarray(sigma_px, dtype=float), (n,))
 
-    def residuals(Tc: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        Pc = X @ Tc[:3, :3].T + Tc[:3, 3]
-        front = Pc[:, 2] > 1e-6
-        z = np.where(front, Pc[:, 2], 1.0)
-        ru = (fx * Pc[:, 0] / z + cx - x[:, 0]) / psig
-        rv = (fy * Pc[:, 1] / z + cy - x[:, 1]) / psig
-        rd = np.where(has_d, (Pc[:, 2] - d0) / dsig, 0.0)
-        return Pc, np.stack([ru, rv], 1), rd, front
+    x0 = np.ascontiguousarray(x)
+    X0 = np.ascontiguousarray(X)
+    psig_c = np.ascontiguousarray(psig, dtype=float)
+    dsig_c = np.ascontiguousarray(dsig, dtype=float)
+    e_px = np.empty(n)
+    r_d = np.empty(n)
+    front = np.empty(n, np.bool_)
+    H = np.empty((6, 6))
+    g = np.empty(6)
 
-    def huber_w(e: FloatArray) -> FloatArray:
-        return np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
+    def evaluate(Tc: FloatArray, mode: int, chi: float) -> float:
+        """Residuals of ``Tc`` into e_px/r_d/front, the cost, and H/g: with Huber weights
+        (mode 0) or with weight 1 on the inliers within ``chi`` (mode 1)."""
+        return _refine_terms(
+            np.ascontiguousarray(Tc[:3, :3]), np.ascontiguousarray(Tc[:3, 3]), X0, x0, d0,
+            has_d, psig_c, dsig_c, fx, fy, cx, cy, huber, mode, chi, e_px, r_d, front, H, g,
+        )  # fmt: skip
 
-    def rho(e: FloatArray) -> float:
-        return float(np.sum(np.where(e <= huber, 0.5 * e * e, huber * (e - 0.5 * huber))))
-
-    def cost(r_px: FloatArray, r_d: FloatArray, front: FloatArray) -> float:
-        # Points that fell behind the camera cost as much as the worst allowed outlier.
-        e_px = np.where(front, np.hypot(r_px[:, 0], r_px[:, 1]), 1e3)
-        return rho(e_px) + rho(np.abs(r_d[has_d & front]))
-
-    def normal_equations(Pc, r_px, r_d, w_px, w_d):
-        Ju, Jv, Jd = _jacobians(np.where(w_px[:, None] > 0, Pc, [0.0, 0.0, 1.0]), fx, fy)
-        J = np.concatenate([Ju / psig[:, None], Jv / psig[:, None], Jd / dsig[:, None]])
-        w = np.concatenate([w_px, w_px, w_d])
-        r = np.concatenate([r_px[:, 0], r_px[:, 1], r_d])
-        Jw = J * w[:, None]
-        return Jw.T @ J, Jw.T @ r
-
-    Pc, r_px, r_d, front = residuals(T)
-    initial_rms = float(np.sqrt(np.mean(np.sum((r_px * psig[:, None])[front] ** 2, axis=1))))
-    current = cost(r_px, r_d, front)
+    current = evaluate(T, 0, 0.0)
+    initial_rms = _rms_px(e_px, psig_c, front)
+    Hc, gc = H.copy(), g.copy()
     iterations = 0
     lam = 1e-6
     for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported after the loop
-        w_px = huber_w(np.hypot(r_px[:, 0], r_px[:, 1])) * front
-        w_d = huber_w(np.abs(r_d)) * (has_d & front)
-        H, g = normal_equations(Pc, r_px, r_d, w_px, w_d)
         # Levenberg-style damping keeps a step from a poor start from overshooting.
         try:
-            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
+            step = np.linalg.solve(Hc + lam * np.diag(np.diag(Hc) + 1e-9), -gc)
         except np.linalg.LinAlgError:
             break
         T_new = se3_exp(step) @ T
-        Pc_new, r_px_new, r_d_new, front_new = residuals(T_new)
-        new = cost(r_px_new, r_d_new, front_new)
+        new = evaluate(T_new, 0, 0.0)
         if new <= current:
-            T, Pc, r_px, r_d, front, current = T_new, Pc_new, r_px_new, r_d_new, front_new, new
+            T, current, Hc, gc = T_new, new, H.copy(), g.copy()
             lam = max(lam / 10.0, 1e-9)
             if np.abs(step).max() < 1e-7:
                 break
@@ -352,16 +425,14 @@ def refine_pose(
             if lam > 1e4:
                 break
     # Covariance at the solution from the inliers' Jacobian (the Gauss-Newton Hessian).
-    e_px = np.hypot(r_px[:, 0], r_px[:, 1])
+    evaluate(T, 1, inlier_chi)
     inliers = front & (e_px < inlier_chi)
     depth_in = inliers & has_d & (np.abs(r_d) < inlier_chi)
-    H, _ = normal_equations(Pc, r_px, r_d, inliers.astype(float), depth_in.astype(float))
     m = 2 * int(inliers.sum()) + int(depth_in.sum())
     chi2 = float(np.sum(e_px[inliers] ** 2) + np.sum(r_d[depth_in] ** 2))
     factor = max(chi2 / max(m - 6, 1), 1.0)
     covariance = pose_covariance(H, factor)
-    e_raw = e_px * psig
-    final_rms = float(np.sqrt(np.mean(e_raw[front] ** 2))) if front.any() else np.inf
+    final_rms = _rms_px(e_px, psig_c, front)
     return Refinement(
         T,
         covariance,

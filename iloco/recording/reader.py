@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -74,6 +75,9 @@ class SessionReader:
             raise RecordingError(f"{self.path}: not an MCAP file")
         self.metadata: dict = {}
         self.stats = ReadStats()
+        #: The reference seen by the last complete :meth:`events` pass (None: not read yet),
+        #: so that :meth:`reference` after a run does not read the whole file again.
+        self._reference: tuple[list[float], list[np.ndarray]] | None = None
         # The metadata record comes first in files we write; read until it is found.
         for record in self._records(stop_at_first_message=True):
             if isinstance(record, Metadata) and record.name == s.METADATA_NAME:
@@ -117,11 +121,14 @@ class SessionReader:
 
     def reference(self) -> Trajectory | None:
         """The reference camera trajectory recorded with the session, if any."""
-        t, poses = [], []
-        for m in self.messages():
-            if m.topic == s.TOPIC_REFERENCE:
-                t.append(s.stamp_seconds(m.message.timestamp))
-                poses.append(s.decode_pose(m.message))
+        if self._reference is not None:
+            t, poses = self._reference
+        else:
+            t, poses = [], []
+            for m in self.messages():
+                if m.topic == s.TOPIC_REFERENCE:
+                    t.append(s.stamp_seconds(m.message.timestamp))
+                    poses.append(s.decode_pose(m.message))
         if not t:
             return None
         order = np.argsort(t, kind="stable")
@@ -149,7 +156,7 @@ class SessionReader:
         if imu not in ("auto", "raw", "device_motion"):
             raise ValueError("imu must be auto, raw or device_motion")
         if imu == "auto":
-            imu = "raw" if s.TOPIC_IMU_RAW in self.topics() else "device_motion"
+            imu = "raw" if self._has_topic(s.TOPIC_IMU_RAW) else "device_motion"
         streams = set(self.metadata.get("image_streams", []))
         decoder = _VideoDecoder() if decode_video else None
         heap: list[tuple[float, int, Event]] = []
@@ -163,6 +170,8 @@ class SessionReader:
         # Pairing waits on the image topics' own progress: a recording may hold IMU messages
         # well ahead of the pictures of the same time (a busy server records pictures late).
         latest_image = -np.inf
+        ref_t: list[float] = []
+        ref_poses: list[np.ndarray] = []
 
         def ready(p: _PendingFrame) -> bool:
             have = {
@@ -200,6 +209,9 @@ class SessionReader:
                     heap,
                     (msg["t"], next(order), ImuSample(msg["t"], msg["rotation_rate"], accel, True)),
                 )
+            elif m.topic == s.TOPIC_REFERENCE:
+                ref_t.append(s.stamp_seconds(msg.timestamp))
+                ref_poses.append(s.decode_pose(msg))
             elif m.topic in (s.TOPIC_VIDEO, s.TOPIC_DEPTH, s.TOPIC_CONFIDENCE):
                 latest_image = max(latest_image, m.t)
                 key = s.to_ns(s.stamp_seconds(msg.timestamp))
@@ -230,6 +242,7 @@ class SessionReader:
         for k in sorted(pending):
             emit(k)
         self.stats.decode_errors = decoder.errors if decoder else 0
+        self._reference = (ref_t, ref_poses)
         while heap:
             yield heapq.heappop(heap)[2]
 
@@ -254,10 +267,36 @@ class SessionReader:
         return None
 
     def topics(self) -> dict[str, int]:
-        """Message count per topic."""
-        counts: dict[str, int] = {}
+        """Message count per topic: from the summary of a finished file (no pass over its
+        messages), else by reading them all (a file cut off by a crash has no summary)."""
+        counts = self._summary_counts()
+        if counts is not None:
+            return counts
+        counts = {}
         for m in self.messages():
             counts[m.topic] = counts.get(m.topic, 0) + 1
+        return counts
+
+    def _has_topic(self, topic: str) -> bool:
+        counts = self._summary_counts()
+        if counts is not None:
+            return topic in counts
+        return any(m.topic == topic for m in self.messages())
+
+    def _summary_counts(self) -> dict[str, int] | None:
+        """Messages per topic from the summary's statistics; None without them."""
+        try:
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, EOFError, struct.error, ValueError, OSError):
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        counts: dict[str, int] = {}
+        for channel_id, n in summary.statistics.channel_message_counts.items():
+            channel = summary.channels.get(channel_id)
+            if channel is not None and n > 0:
+                counts[channel.topic] = counts.get(channel.topic, 0) + n
         return counts
 
 

@@ -178,3 +178,59 @@ def test_pose_chi2_ignores_directions_one_estimate_cannot_see():
     blind_x[3, 3] = 1.0  # one estimate cannot see x (a plain wall)
     assert pose_chi2(off_x, sharp, T, blind_x) < 0.01
     assert np.isinf(pose_chi2(T, np.zeros((6, 6)), T, np.zeros((6, 6))))
+
+
+@pytest.mark.parametrize("mode", [0, 1])
+def test_compiled_normal_equations_match_the_written_out_jacobians(mode):
+    """The refinement's one-pass kernel against J^T W J / J^T W r from :func:`_jacobians`,
+    with Huber weights (mode 0) and with 0/1 inlier weights (mode 1), outliers, points
+    without depth and one behind the camera included."""
+    from iloco.odometry.pose_solvers import _jacobians, _refine_terms
+
+    rng = np.random.default_rng(3)
+    n = 60
+    X = _scene(n, rng)
+    X[0, 2] = -1.0  # behind the camera
+    T = se3_exp(rng.normal(0, 0.02, 6)) @ T_TRUE
+    Pc = X @ T[:3, :3].T + T[:3, 3]
+    x = np.c_[K[0, 0] * Pc[:, 0] / Pc[:, 2] + K[0, 2], K[1, 1] * Pc[:, 1] / Pc[:, 2] + K[1, 2]]
+    x += rng.normal(0, 1.5, (n, 2))
+    x[1:8] += 40.0  # outliers
+    d = Pc[:, 2] + rng.normal(0, 0.03, n)
+    d[rng.random(n) < 0.3] = np.nan
+    has_d = np.isfinite(d)
+    psig = 1.2 ** rng.integers(0, 3, n).astype(float)
+    dsig = np.full(n, 0.02)
+    huber, chi = 2.0, 3.0
+    e_px, r_d, front = np.empty(n), np.empty(n), np.empty(n, bool)
+    H, g = np.empty((6, 6)), np.empty(6)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    args = (T[:3, :3].copy(), T[:3, 3].copy(), X, x, np.where(has_d, d, 0.0), has_d, psig, dsig)
+    cost = _refine_terms(*args, fx, fy, cx, cy, huber, mode, chi, e_px, r_d, front, H, g)
+
+    ok = Pc[:, 2] > 1e-6
+    z = np.where(ok, Pc[:, 2], 1.0)
+    ru = (fx * Pc[:, 0] / z + cx - x[:, 0]) / psig
+    rv = (fy * Pc[:, 1] / z + cy - x[:, 1]) / psig
+    rd = np.where(has_d, (Pc[:, 2] - np.where(has_d, d, 0.0)) / dsig, 0.0)
+    e = np.hypot(ru, rv)
+    np.testing.assert_allclose(e_px, e)
+    np.testing.assert_array_equal(front, ok)
+    if mode == 0:
+        w = np.where(e <= huber, 1.0, huber / e) * ok
+        wd = np.where(np.abs(rd) <= huber, 1.0, huber / np.maximum(np.abs(rd), 1e-12))
+        wd = wd * (has_d & ok)
+    else:
+        w = ((e < chi) & ok).astype(float)
+        wd = ((w > 0) & has_d & (np.abs(rd) < chi)).astype(float)
+    Ju, Jv, Jd = _jacobians(np.where(ok[:, None], Pc, [0.0, 0.0, 1.0]), fx, fy)
+    J = np.concatenate([Ju / psig[:, None], Jv / psig[:, None], Jd / dsig[:, None]])
+    W = np.concatenate([w, w, wd])
+    r = np.concatenate([ru, rv, rd])
+    np.testing.assert_allclose(H, (J * W[:, None]).T @ J, rtol=1e-10, atol=1e-6)
+    np.testing.assert_allclose(g, (J * W[:, None]).T @ r, rtol=1e-10, atol=1e-6)
+
+    def rho(a):
+        return np.where(a <= huber, 0.5 * a * a, huber * (a - 0.5 * huber)).sum()
+
+    assert cost == pytest.approx(rho(np.where(ok, e, 1e3)) + rho(np.abs(rd[has_d & ok])))
