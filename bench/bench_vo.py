@@ -46,6 +46,7 @@ def run(vo: RgbdOdometry, events) -> dict:
     reasons: Counter = Counter()
     wall, cpu, stages = [], [], {}
     episodes = []  # (start, end) of each run of LOST frames
+    joint = 0  # frames whose pose was solved from the matches and the depth together
     for event in events:
         if not isinstance(event, RgbdFrame):
             continue
@@ -59,6 +60,7 @@ def run(vo: RgbdOdometry, events) -> dict:
             continue
         states[est.state.value] += 1
         methods[est.info.get("method", "predicted")] += 1
+        joint += bool(est.info.get("joint"))
         if est.state is TrackingState.LOST:
             reasons[est.info["reason"].split(" (")[0]] += 1
             if not episodes or episodes[-1][1] is not None:
@@ -69,6 +71,7 @@ def run(vo: RgbdOdometry, events) -> dict:
         "frames": len(wall),
         "states": dict(states),
         "methods": dict(methods),
+        "joint": joint,
         "loss_reasons": dict(reasons),
         "losses": len(episodes),
         "recoveries": sum(1 for e in episodes if e[1] is not None),
@@ -238,7 +241,7 @@ def print_run(name: str, s: dict) -> None:
         acc += f", drift {s['drift_percent_per_m']:.2f} %/m"
     print(
         f"{name:24s} {acc:32s} lost {s['states'].get('lost', 0):4d} frames in {s['losses']} "
-        f"episodes, {s['recoveries']} recovered, {s['keyframes']} keyframes, "
+        f"episodes, {s['recoveries']} recovered, {s['keyframes']} keyframes, {s['joint']} joint, "
         f"median {s['ms_median']:.1f} ms (cpu {s['cpu_ms_median']:.1f})"
     )
     if s["loss_reasons"]:

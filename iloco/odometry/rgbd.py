@@ -6,18 +6,24 @@ Kabsch on 3D-3D matches and PnP-RANSAC on 3D-2D matches — and the one more mat
 with is refined by robust Gauss-Newton on reprojection and depth residuals, which also gives
 the covariance the back end needs. Tracking against a keyframe rather than the previous
 frame means that while the camera stays near a keyframe, errors do not add up frame by
-frame. A constant-velocity prediction narrows matching to windows around where the map
-points should appear.
+frame; a new keyframe is also tracked against the keyframe before the previous one and its
+pose fused from both tracks (:func:`iloco.odometry.local_map.fuse_poses`), so errors do not
+add up keyframe by keyframe either. A constant-velocity prediction narrows matching to
+windows around where the map points should appear.
 
 Frames without colour, or with too little texture, go to a fallback aligner (depth ICP)
 against the keyframe's depth; when there is none, or it fails too, the frame is reported
 ``LOST`` with the reason, the pose is the prediction, and the next frames try the last
 keyframe again (``RECOVERED`` when they succeed). A visual pose that is implausibly fast goes
 to the fallback too; one from few inliers is checked against depth ICP and replaced by ICP's
-when the two disagree beyond their covariances (chi-square). Depth ICP holds to the
-constant-velocity prediction as a soft prior (a plain wall leaves directions it cannot see),
-keeps its keyframe until the camera has moved on, and after a degenerate alignment the
-prediction's velocity fades: the unseen directions were predicted, not measured.
+when the two disagree beyond their covariances (chi-square). A visual pose from fewer than
+``joint_inliers`` inliers is then solved again with the depth (:mod:`iloco.odometry.joint`:
+reprojection and point-to-plane residuals in one robust Gauss-Newton): a few texture patches
+leave rotation and translation along the wall entangled, which the planes in view fix. Depth
+ICP holds to the constant-velocity prediction as a soft prior (a plain wall leaves directions
+it cannot see), keeps its keyframe until the camera has moved on, and after a degenerate
+alignment the prediction's velocity fades in the directions ICP could not see: those were
+predicted, not measured.
 
 World frame: the first keyframe's camera frame (or ``initial_pose`` when given): vision alone
 cannot know gravity.
@@ -43,6 +49,8 @@ from iloco.odometry.features import (
     guided_match,
     match,
 )
+from iloco.odometry.joint import VisualTerms, icp_depth_stages, joint_refine
+from iloco.odometry.local_map import fuse_poses
 from iloco.odometry.normals import jit_cached
 from iloco.odometry.pose_solvers import (
     pnp_ransac,
@@ -52,6 +60,7 @@ from iloco.odometry.pose_solvers import (
     relative_motion,
     reprojection_errors,
 )
+from iloco.pipeline.prefetch import PreparedFrames
 from iloco.types import Event, Intrinsics, RgbdFrame, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -109,6 +118,19 @@ class RgbdVoConfig:
     #: 3.43 cm at 70-150, 3.05 at 40); fewer checks are also cheaper (each is a whole ICP).
     weak_inliers: int = 40
     weak_chi2: float = 22.5
+    #: A visual pose from fewer inliers than this is solved again together with depth ICP
+    #: (:mod:`iloco.odometry.joint`: reprojection and point-to-plane residuals in one robust
+    #: Gauss-Newton), so that the wall's depth fixes the directions a few clustered texture
+    #: patches leave loose (0: never). Measured (60 s VO, ATE textureless / room loop):
+    #: 0 (off) 56.2 / 4.6 cm; 150 13.4 / 2.5 cm; every visual frame 13.4 cm, at more cost.
+    joint_inliers: int = 150
+    #: ICP's finest pyramid levels the joint solve uses (it starts from the visual pose,
+    #: already close: the coarsest levels' wide gates are not needed).
+    joint_levels: int = 3
+    #: Weight of the depth residuals in the joint solve, on top of ICP's own (which inflates
+    #: the variance of neighbouring pixels, not independent, ``covariance_inflation``).
+    #: 10 gave 13.0 cm on the textureless 60 s run (1: 13.4), within run-to-run noise.
+    joint_depth_weight: float = 1.0
     #: New keyframe when the inliers fall below this fraction of those of the first frame
     #: tracked against the keyframe (how much of what it could see is still in view) ...
     #: Each new keyframe adds its own error: 0.5 and 60 (from 0.6 and 80) cut the room
@@ -124,8 +146,14 @@ class RgbdVoConfig:
     #: The prediction's velocity decays with this time constant (s) while tracking is lost.
     lost_velocity_decay: float = 0.3
     #: After a degenerate fallback alignment the prediction's velocity decays with this time
-    #: constant (s; 0: not at all): the unseen directions were predicted, not measured.
-    degenerate_velocity_decay: float = 0.3
+    #: constant (s; 0: not at all): the unseen directions were predicted, not measured ...
+    #: Textureless 60 s VO ATE (with the joint solve): 0.3 s 18.5 cm, 1.0 s 24.1, none 57.0,
+    #: 0.1 s 14.8, 0.03 s 15.3; 0.1 s in the free directions only 13.4 (0.3 s 15.7; toward
+    #: the mean velocity of the last 0.5 s instead of rest: 18.8).
+    degenerate_velocity_decay: float = 0.1
+    #: ... only in the directions the alignment left free (its covariance says which),
+    #: not in those it measured (e.g. the walk toward the wall, the turn).
+    degenerate_decay_free_only: bool = True
     #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
     #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
     fallback_speed_sigma: float = 0.3
@@ -137,6 +165,17 @@ class RgbdVoConfig:
     fallback_keyframe_interval: float = 1.0
     #: Scale on the reported covariance (keyframe tracking is not independent per frame).
     covariance_scale: float = 1.0
+    #: A new keyframe (tracked against the previous one) is also tracked against this many
+    #: keyframes before that, and its pose fused from all the measurements (information-
+    #: weighted; one further than ``anchor_chi2`` from the first is left out): each keyframe
+    #: then no longer adds its one step's error to the chain alone. 0: off.
+    #: Measured side by side (60 s room loop, VO, ATE / drift per metre; CPU per keyframe on
+    #: a loaded 2-core machine whose frame median was 40 ms): 0 anchors 2.52 cm / 1.14 %,
+    #: 1: 1.24 cm / 0.76 % (28 ms), 2: 0.96 cm / 0.75 % (48 ms), 4: 0.75 cm / 0.60 %.
+    keyframe_anchors: int = 1
+    anchor_chi2: float = 22.5
+    #: The anchors' tracks solved jointly with depth ICP as weak tracks are (``joint_inliers``).
+    anchor_joint: bool = True
 
 
 @dataclass
@@ -178,6 +217,8 @@ class _Track:
     info: dict
     #: Inlier keypoints (N, 2) in the working picture's pixels (visual tracks only).
     inlier_uv: FloatArray | None = None
+    #: The matches the visual pose was refined on (visual tracks only), for a joint solve.
+    visual: VisualTerms | None = None
 
 
 def depth_at(
@@ -264,8 +305,26 @@ class IcpAligner:
 
         self._icp = icp
         self.config = config or icp.IcpConfig()
-        self._ref_key: int | None = None
-        self._ref_pyramid = None
+        #: The last few reference frames' pyramids (a new keyframe is also aligned to the
+        #: keyframes before it: ``keyframe_anchors``), frames held: an id could be reused.
+        self._refs: list[tuple[RgbdFrame, object]] = []
+        self._cur_frame: RgbdFrame | None = None
+        self._cur_pyramid = None
+
+    def pyramids(self, ref: RgbdFrame, cur: RgbdFrame):
+        """The depth pyramids of ``ref`` and ``cur``, each built once (a frame checked by ICP
+        and then solved jointly is not prepared twice)."""
+        icp, cfg = self._icp, self.config
+        ref_pyramid = next((p for f, p in self._refs if f is ref), None)
+        if ref_pyramid is None and ref is self._cur_frame:
+            ref_pyramid = self._cur_pyramid  # a new keyframe: its pyramid was just built
+        if ref_pyramid is None:
+            ref_pyramid = icp.prepare(ref.depth, ref.depth_intrinsics, ref.confidence, cfg)
+        self._refs = [(f, p) for f, p in self._refs if f is not ref][-3:] + [(ref, ref_pyramid)]
+        if self._cur_frame is not cur:
+            self._cur_pyramid = icp.prepare(cur.depth, cur.depth_intrinsics, cur.confidence, cfg)
+            self._cur_frame = cur
+        return ref_pyramid, self._cur_pyramid
 
     def __call__(
         self,
@@ -280,11 +339,8 @@ class IcpAligner:
         if ref.depth is None or cur.depth is None:
             return None
         icp, cfg = self._icp, self.config
-        if self._ref_key != id(ref):
-            self._ref_pyramid = icp.prepare(ref.depth, ref.depth_intrinsics, ref.confidence, cfg)
-            self._ref_key = id(ref)
-        cur_pyr = icp.prepare(cur.depth, cur.depth_intrinsics, cur.confidence, cfg)
-        result = icp.icp_align_pyramids(self._ref_pyramid, cur_pyr, T_init, cfg, prior_information)
+        ref_pyr, cur_pyr = self.pyramids(ref, cur)
+        result = icp.icp_align_pyramids(ref_pyr, cur_pyr, T_init, cfg, prior_information)
         if not result.ok:
             return None
         info = {
@@ -335,6 +391,7 @@ class RgbdOdometry:
             self._fallback = fallback  # type: ignore[assignment]
         self._T0 = np.eye(4) if initial_pose is None else np.asarray(initial_pose, float)
         self._kf: _Keyframe | None = None
+        self._anchors: list[_Keyframe] = []  # the keyframes before the current one
         self._times: list[float] = []
         self._poses: list[FloatArray] = []
         self._last_t: float | None = None
@@ -342,6 +399,7 @@ class RgbdOdometry:
         self._velocity = np.zeros(6)  # body-frame twist (omega, v) per second
         self._lost_since: float | None = None
         self._last_degenerate = False
+        self._free_projector: FloatArray | None = None  # see _free_directions
         self._fallback_prev: tuple[float, FloatArray] | None = None
         self._fallback_now: tuple[float, FloatArray] | None = None
         #: Per-stage seconds of the last frame (for benchmarks).
@@ -350,6 +408,8 @@ class RgbdOdometry:
         #: The last frame's inlier keypoints (N, 2) in colour pixels, or None (a frame not
         #: tracked by vision): for a live viewer. Only the last frame's: memory stays flat.
         self.last_inlier_pixels: FloatArray | None = None
+        #: Frames made ready ahead by :meth:`prepare` (a worker thread), with their timings.
+        self._prepared: PreparedFrames[tuple[_FramePrep, dict[str, float]]] = PreparedFrames()
 
     # -- the Odometry protocol ------------------------------------------------------------
 
@@ -361,7 +421,12 @@ class RgbdOdometry:
         self.last_inlier_pixels = None
         frame = event
         self._feed_fallback_odometry(frame)
-        prep = self._prepare(frame)
+        ahead = self._prepared.take(frame)
+        if ahead is None:
+            prep = self._prepare(frame)
+        else:
+            prep, prep_timings = ahead
+            self.timings.update(prep_timings)
         if self._kf is None:
             return self._initialise(prep)
         estimate = self._track(prep)
@@ -386,8 +451,19 @@ class RgbdOdometry:
 
     # -- preparation ----------------------------------------------------------------------
 
-    def _prepare(self, frame: RgbdFrame) -> _FramePrep:
-        clock = _Clock(self.timings)
+    def prepare(self, frame: RgbdFrame) -> None:
+        """HOOK (prefetch, :func:`iloco.pipeline.prefetched`): make ``frame`` ready for
+        :meth:`process` ahead, on a worker thread while the frame before is tracked.
+
+        The preparation (ORB, depth at the features) depends on the frame and the
+        configuration only, so the estimates are the same with or without it. One thread
+        at a time may call it.
+        """
+        timings: dict[str, float] = {}
+        self._prepared.put(frame, (self._prepare(frame, timings), timings))
+
+    def _prepare(self, frame: RgbdFrame, timings: dict[str, float] | None = None) -> _FramePrep:
+        clock = _Clock(self.timings if timings is None else timings)
         if frame.colour is None:
             K = frame.intrinsics
             empty = self._extractor.detect(np.zeros((8, 8), np.uint8))
@@ -409,10 +485,63 @@ class RgbdOdometry:
         clock("depth")
         return _FramePrep(frame, K, features, points, z)
 
-    def _make_keyframe(self, prep: _FramePrep, T_world: FloatArray) -> _Keyframe:
+    def _anchor_keyframe(
+        self, prep: _FramePrep, T_world: FloatArray, track: _Track | None
+    ) -> FloatArray:
+        """The new keyframe's pose, fused from its track against the current keyframe and
+        new tracks against the keyframes before it (``keyframe_anchors``).
+
+        Tracked against the previous keyframe alone, each keyframe inherits that keyframe's
+        error plus one step's: a random walk (on the simulated room loop ~3 mm per keyframe,
+        mostly lateral translation traded for rotation, which sparse depth barely tells
+        apart). Measured against the keyframes before as well, the errors of the keyframes
+        it hangs from average. Only visual tracks are anchored (a fallback pose stays).
+        """
+        cfg = self.config
+        old = self._kf
+        if (
+            cfg.keyframe_anchors <= 0
+            or track is None
+            or track.method != "vo"
+            or track.covariance is None
+            or old is None
+            or self._lost_since is not None
+        ):
+            return T_world
+        saved = dict(self.timings)
+        spent: dict[str, float] = {}
+        clock = _Clock(spent)
+        candidates = [(T_world, track.covariance)]
+        for kf in self._anchors[-cfg.keyframe_anchors :]:
+            T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_world
+            vision, _ = self._track_visual(prep, kf, T_kf_from_pred, True)
+            if vision is None:
+                continue
+            measured = vision
+            if cfg.anchor_joint and vision.inliers < cfg.joint_inliers:
+                measured = self._track_joint(prep, kf, T_kf_from_pred, vision) or vision
+            if measured.covariance is not None:
+                T_anchored = kf.T_world_from_kf @ measured.T_kf_from_cur
+                candidates.append((T_anchored, measured.covariance))
+        T_new, _ = fuse_poses(T_world, candidates, cfg.anchor_chi2)
+        clock("anchor")
+        # The anchors' stages are counted apart, not as tracking's.
+        self.timings.clear()
+        self.timings.update(saved, anchor=spent["anchor"])
+        if self._last_t == prep.frame.t and self._last_T is not None:
+            self._last_T = T_new.copy()  # the motion model goes on from the fused pose
+        return T_new
+
+    def _make_keyframe(
+        self, prep: _FramePrep, T_world: FloatArray, track: _Track | None = None
+    ) -> _Keyframe:
         has = np.isfinite(prep.depth)
         visual = prep.frame.colour is not None and int(has.sum()) >= self.config.min_inliers
+        old = self._kf
+        if self._kf is None or self._lost_since is not None:
+            self._anchors = []  # a new map: nothing before it to anchor to
         if visual:
+            T_world = self._anchor_keyframe(prep, T_world, track)
             feats = prep.features.subset(np.flatnonzero(has))
             kf = _Keyframe(
                 prep.frame.t,
@@ -427,6 +556,9 @@ class RgbdOdometry:
             kf = _Keyframe(
                 prep.frame.t, T_world.copy(), prep.frame, None, None, np.zeros((0, 3)), None
             )
+        n_anchors = self.config.keyframe_anchors
+        if n_anchors > 0 and old is not None and old.visual and self._lost_since is None:
+            self._anchors = [*self._anchors, old][-n_anchors:]
         self.keyframes.append(prep.frame.t)
         return kf
 
@@ -469,7 +601,15 @@ class RgbdOdometry:
             # The last pose came from a degenerate alignment, which kept the prediction in
             # the directions it could not see: that velocity was never measured, so it
             # fades, instead of carrying one bad step on through a whole plain wall.
-            velocity = velocity * np.exp(-dt / cfg.degenerate_velocity_decay)
+            fade = 1.0 - np.exp(-dt / cfg.degenerate_velocity_decay)
+            P = self._free_projector
+            if cfg.degenerate_decay_free_only and P is not None:
+                # Only in the directions the alignment could not see: the others were
+                # measured (e.g. the walk toward a wall).
+                D = np.diag([_ROTATION_SCALE_M] * 3 + [1.0] * 3)
+                velocity = velocity - fade * np.linalg.solve(D, P @ (D @ velocity))
+            else:
+                velocity = velocity * (1.0 - fade)
         T_pred = _predict(self._last_T, velocity, dt)
         T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_pred
         trusted = self._lost_since is None
@@ -500,6 +640,8 @@ class RgbdOdometry:
                         track, why = checked
                         reasons.append(why)
                         checked_fallback = True
+                if track is not None and track.method == "vo" and track.inliers < cfg.joint_inliers:
+                    track = self._track_joint(prep, kf, T_kf_from_pred, track) or track
         if track is None and self.has_fallback and prep.frame.depth is not None:
             track, why = self._track_fallback(prep, kf, T_kf_from_pred)
             checked_fallback = track is not None
@@ -526,6 +668,8 @@ class RgbdOdometry:
             info["lost_for_s"] = t - self._lost_since
         self._lost_since = None
         self._last_degenerate = bool(track.info.get("degenerate", False))
+        free = _free_directions(track.covariance) if self._last_degenerate else None
+        self._free_projector = free
         T_world = kf.T_world_from_kf @ track.T_kf_from_cur
         self._update_motion(T_world, t)
         covariance = None if track.covariance is None else track.covariance * cfg.covariance_scale
@@ -540,8 +684,11 @@ class RgbdOdometry:
             info=info,
         )
         if self._needs_keyframe(prep, kf, track, t):
-            self._kf = self._make_keyframe(prep, T_world)
-            estimate = replace(estimate, keyframe=True)
+            self._kf = self._make_keyframe(prep, T_world, track)
+            # The keyframe's pose may have been refined from the keyframes before it.
+            estimate = replace(
+                estimate, keyframe=True, T_world_from_cam=self._kf.T_world_from_kf.copy()
+            )
         clock("keyframe")
         return estimate
 
@@ -636,6 +783,15 @@ class RgbdOdometry:
             "features": len(feats),
             "keyframe_points": len(kf.points),
         }
+        keep = err_final < 2.0 * cfg.pnp_threshold_px
+        visual = VisualTerms.make(
+            X_kf[keep],
+            uv[keep],
+            K,
+            sigma_px=level_sigma[keep],
+            depths=z_cur[keep],
+            depth_sigma=a + b * np.nan_to_num(z_cur[keep], nan=1.0),
+        )
         return (
             _Track(
                 invert_pose(refined.T_cam_from_ref),
@@ -644,6 +800,7 @@ class RgbdOdometry:
                 "vo",
                 info,
                 uv[err_final < cfg.pnp_threshold_px],
+                visual,
             ),
             "",
         )
@@ -693,20 +850,81 @@ class RgbdOdometry:
         )
         return icp_track, why
 
+    def _track_joint(
+        self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray, vision: _Track
+    ) -> _Track | None:
+        """A visual pose from few inliers solved again with the depth (one Gauss-Newton on
+        the matches' reprojection and depth ICP's point-to-plane residuals, from the visual
+        pose): a few texture patches on a wall leave rotation and translation along it
+        entangled, which the wall's depth (and any other plane in view) resolves, while the
+        matches fix the directions the planes leave free. None when there is no depth to
+        add (vision then stands)."""
+        cfg = self.config
+        aligner = self._fallback
+        if (
+            not isinstance(aligner, IcpAligner)
+            or vision.visual is None
+            or len(vision.visual) < 3
+            or prep.frame.depth is None
+            or kf.frame.depth is None
+        ):
+            return None
+        clock = _Clock(self.timings)
+        ref_pyr, cur_pyr = aligner.pyramids(kf.frame, prep.frame)
+        z = vision.visual.depths[np.isfinite(vision.visual.depths)]
+        result = joint_refine(
+            vision.T_kf_from_cur,
+            vision.visual,
+            icp_depth_stages(ref_pyr, cur_pyr, aligner.config, cfg.joint_depth_weight)[
+                -max(cfg.joint_levels, 1) :
+            ],
+            None,
+            huber=cfg.huber,
+            inlier_chi=cfg.pnp_threshold_px / cfg.sigma_px,
+            scale_m=float(np.median(z)) if len(z) else 2.0,
+        )
+        clock("joint")
+        inliers = int(result.inliers.sum())
+        if result.pairs < aligner.config.min_inliers or inliers < cfg.min_inliers:
+            return None
+        shift, turn = relative_motion(vision.T_kf_from_cur, result.T_ref_from_cur)
+        info = dict(vision.info)
+        info.update(
+            joint=True,
+            icp_pairs=result.pairs,
+            degenerate=result.degenerate,
+            joint_shift_m=shift,
+            joint_turn_deg=float(np.degrees(turn)),
+        )
+        return _Track(
+            result.T_ref_from_cur,
+            result.covariance,
+            inliers,
+            vision.method,
+            info,
+            vision.visual.pixels[result.inliers],
+            vision.visual,
+        )
+
+    def _fallback_prior(self, t: float) -> FloatArray | None:
+        """Information (6x6) of the constant-velocity prediction of the pose at ``t``: the
+        velocity may change by ``fallback_speed_sigma``/``fallback_rate_sigma`` per frame."""
+        cfg = self.config
+        if cfg.fallback_speed_sigma <= 0 or cfg.fallback_rate_sigma <= 0:
+            return None
+        assert self._last_t is not None
+        dt = max(t - self._last_t, 1e-3)
+        rot = (cfg.fallback_rate_sigma * dt) ** -2
+        trans = (cfg.fallback_speed_sigma * dt) ** -2
+        return np.diag([rot] * 3 + [trans] * 3)
+
     def _track_fallback(
         self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray
     ) -> tuple[_Track | None, str]:
         clock = _Clock(self.timings)
         if self._fallback is not None:
-            cfg = self.config
             if isinstance(self._fallback, IcpAligner):
-                prior = None
-                if cfg.fallback_speed_sigma > 0 and cfg.fallback_rate_sigma > 0:
-                    assert self._last_t is not None
-                    dt = max(prep.frame.t - self._last_t, 1e-3)
-                    rot = (cfg.fallback_rate_sigma * dt) ** -2
-                    trans = (cfg.fallback_speed_sigma * dt) ** -2
-                    prior = np.diag([rot] * 3 + [trans] * 3)
+                prior = self._fallback_prior(prep.frame.t)
                 result = self._fallback(kf.frame, prep.frame, T_kf_from_pred, prior)
             else:
                 result = self._fallback(kf.frame, prep.frame, T_kf_from_pred)
@@ -817,6 +1035,24 @@ class RgbdOdometry:
             or np.degrees(angle) > cfg.keyframe_rotation_deg
             or t - kf.t > cfg.keyframe_interval
         )
+
+
+#: Rotations are judged as the motion of points this far away (m) when deciding which
+#: directions of a motion an alignment saw.
+_ROTATION_SCALE_M = 2.0
+
+
+def _free_directions(covariance: FloatArray | None, sigma: float = 0.1) -> FloatArray | None:
+    """Projector (6x6, on ``(omega * _ROTATION_SCALE_M, v)``) onto the directions an
+    alignment left free: those whose standard deviation exceeds ``sigma`` (m). Depth ICP
+    reports ``degenerate_sigma`` (1 m) there and millimetres elsewhere, so the split is
+    clear. None without a covariance."""
+    if covariance is None:
+        return None
+    D = np.diag([_ROTATION_SCALE_M] * 3 + [1.0] * 3)
+    lam, U = np.linalg.eigh(D @ np.asarray(covariance) @ D)
+    free = U[:, lam > sigma**2]
+    return free @ free.T
 
 
 def _to_colour_pixels(uv: FloatArray, K: Intrinsics, frame: RgbdFrame) -> FloatArray:

@@ -1,0 +1,236 @@
+"""Keyframes placed from more than one keyframe: pose fusion, the local bundle adjustment
+(solver on synthetic scenes, the window on keyframes), and anchored keyframes in the RGB-D VO
+on a simulated room loop against ground truth."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from iloco.geometry import invert_pose, make_pose, se3_exp, se3_log, so3_exp
+from iloco.odometry.local_map import LocalMap, LocalMapConfig, bundle_adjust, skew_batch
+from iloco.types import Intrinsics
+
+K = Intrinsics(500.0, 500.0, 320.0, 180.0, 640, 360)
+
+
+def _scene(n_kf=4, n_pt=300, seed=0):
+    """Cameras walking sideways along x, looking along +z at points 1.5-4 m away."""
+    rng = np.random.default_rng(seed)
+    poses = np.array(
+        [make_pose(so3_exp([0.0, 0.02 * k, 0.0]), [0.08 * k, 0.01 * k, 0.0]) for k in range(n_kf)]
+    )
+    X = np.c_[rng.uniform(-2, 2.3, n_pt), rng.uniform(-1.2, 1.2, n_pt), rng.uniform(1.5, 4, n_pt)]
+    return poses, X
+
+
+def _observe(poses, X, rng=None, px_noise=0.0, depth_noise=0.0):
+    kf, pt, uv, depth = [], [], [], []
+    for k, T in enumerate(poses):
+        Pc = (X - T[:3, 3]) @ T[:3, :3]
+        u = K.fx * Pc[:, 0] / Pc[:, 2] + K.cx
+        v = K.fy * Pc[:, 1] / Pc[:, 2] + K.cy
+        ok = (u > 0) & (u < K.width) & (v > 0) & (v < K.height)
+        idx = np.flatnonzero(ok)
+        kf.append(np.full(len(idx), k))
+        pt.append(idx)
+        obs = np.c_[u[idx], v[idx]]
+        z = Pc[idx, 2].copy()
+        if rng is not None:
+            obs = obs + px_noise * rng.standard_normal(obs.shape)
+            z = z + depth_noise * rng.standard_normal(z.shape)
+        uv.append(obs)
+        depth.append(z)
+    return (np.concatenate(a) for a in (kf, pt, uv, depth))
+
+
+def _pose_error(A, B):
+    E = invert_pose(A) @ B
+    return float(np.linalg.norm(E[:3, 3])), float(np.linalg.norm(se3_log(E)[:3]))
+
+
+def test_skew_batch_is_the_cross_product():
+    rng = np.random.default_rng(1)
+    a, b = rng.standard_normal((5, 3)), rng.standard_normal((5, 3))
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", skew_batch(a), b), np.cross(a, b))
+
+
+def test_bundle_adjustment_recovers_perturbed_poses_and_points_exactly():
+    poses, X = _scene()
+    kf, pt, uv, depth = _observe(poses, X)
+    depth[::2] = np.nan  # half the observations without depth: reprojection alone
+    rng = np.random.default_rng(2)
+    start = poses.copy()
+    for k in range(1, len(poses)):
+        xi = np.r_[0.01 * rng.standard_normal(3), 0.02 * rng.standard_normal(3)]
+        start[k] = poses[k] @ se3_exp(xi)
+    X0 = X + 0.02 * rng.standard_normal(X.shape)
+    fixed = np.array([True, False, False, False])
+    res = bundle_adjust(
+        start, fixed, X0, kf, pt, uv, depth, np.ones(len(kf)), np.full(len(kf), 0.01),
+        np.tile([K.fx, K.fy, K.cx, K.cy], (len(poses), 1)), iterations=15,
+    )  # fmt: skip
+    assert res.final_cost < 1e-6 * res.initial_cost
+    np.testing.assert_array_equal(res.poses[0], start[0])  # the fixed one stays
+    for k in range(1, len(poses)):
+        dt, dr = _pose_error(poses[k], res.poses[k])
+        assert dt < 1e-5 and dr < 1e-6, (k, dt, dr)
+    # Points seen once without depth lie anywhere on their ray; the others are fixed.
+    seen = np.bincount(pt, minlength=len(X))
+    with_depth = np.bincount(pt, weights=np.isfinite(depth), minlength=len(X))
+    determined = (seen >= 2) | (with_depth > 0)
+    assert determined.sum() > 200
+    np.testing.assert_allclose(res.points[determined], X[determined], atol=1e-4)
+
+
+def test_bundle_adjustment_shrugs_off_outliers_and_beats_a_single_view():
+    """With noise and 5 % gross outliers, the refined last pose is better than the start and
+    within 2 mm / 0.05 deg of the truth (1 px, 1 cm noise; its start was 2 cm off)."""
+    poses, X = _scene(n_kf=5, n_pt=400, seed=3)
+    rng = np.random.default_rng(4)
+    kf, pt, uv, depth = _observe(poses, X, rng, px_noise=1.0, depth_noise=0.01)
+    bad = rng.random(len(kf)) < 0.05
+    uv[bad] += rng.uniform(-40, 40, (int(bad.sum()), 2))
+    start = poses.copy()
+    start[-1] = poses[-1] @ se3_exp([0.005, -0.004, 0.003, 0.02, -0.01, 0.01])
+    X0 = X + 0.01 * rng.standard_normal(X.shape)
+    fixed = np.array([True, True, False, False, False])
+    res = bundle_adjust(
+        start, fixed, X0, kf, pt, uv, depth, np.ones(len(kf)), np.full(len(kf), 0.01),
+        np.tile([K.fx, K.fy, K.cx, K.cy], (len(poses), 1)), huber=2.0, iterations=10,
+    )  # fmt: skip
+    dt, dr = _pose_error(poses[-1], res.poses[-1])
+    assert dt < 0.002 and np.degrees(dr) < 0.05, (dt, np.degrees(dr))
+    assert (res.chi_px[bad] > 4).mean() > 0.8  # the outliers stand out after refinement
+
+
+def _features(T, X, desc, rng, px_noise=0.5, depth_noise=0.01):
+    Pc = (X - T[:3, 3]) @ T[:3, :3]
+    u = K.fx * Pc[:, 0] / Pc[:, 2] + K.cx
+    v = K.fy * Pc[:, 1] / Pc[:, 2] + K.cy
+    idx = np.flatnonzero((u > 5) & (u < K.width - 5) & (v > 5) & (v < K.height - 5))
+    uv = np.c_[u[idx], v[idx]] + px_noise * rng.standard_normal((len(idx), 2))
+    z = Pc[idx, 2] + depth_noise * rng.standard_normal(len(idx))
+    return uv, desc[idx], np.zeros(len(idx), np.int32), z
+
+
+def test_local_map_cuts_the_error_a_new_keyframe_brings():
+    """Keyframes placed with a 4 mm error each (as one-frame tracking does) come out of the
+    window closer to the truth, and the window never keeps more than its size."""
+    poses, X = _scene(n_kf=8, n_pt=600, seed=5)
+    rng = np.random.default_rng(6)
+    desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
+    lm = LocalMap(LocalMapConfig(window=5))
+    before, after = [], []
+    for k, T in enumerate(poses):
+        guess = T.copy()
+        if k > 0:
+            noise = np.r_[0.0015 * rng.standard_normal(3), 0.004 * rng.standard_normal(3)]
+            guess = T @ se3_exp(noise)
+        uv, d, octave, z = _features(T, X, desc, rng)
+        update = lm.add_keyframe(guess, K, uv, d, octave, z)
+        if k > 0:
+            before.append(_pose_error(T, guess)[0])
+            after.append(_pose_error(T, update.T_world_from_cam)[0])
+            assert update.matched > 100
+        assert len(lm) <= 5
+    assert np.mean(after) < 0.5 * np.mean(before), (np.mean(before), np.mean(after))
+
+
+def test_local_map_reset_starts_afresh():
+    poses, X = _scene(n_kf=2, seed=7)
+    rng = np.random.default_rng(8)
+    desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
+    lm = LocalMap()
+    lm.add_keyframe(poses[0], K, *_features(poses[0], X, desc, rng))
+    assert len(lm.landmarks) > 100
+    lm.reset()
+    update = lm.add_keyframe(poses[1], K, *_features(poses[1], X, desc, rng))
+    assert len(lm) == 1 and update.matched == 0
+    np.testing.assert_array_equal(update.T_world_from_cam, poses[1])
+
+
+# -- fusing a keyframe's pose from several anchors ---------------------------------------
+
+
+def test_fuse_poses_weighs_by_information_and_gates_outliers():
+    from iloco.odometry.local_map import fuse_poses
+
+    truth = make_pose(so3_exp([0.1, -0.2, 0.05]), [1.0, 2.0, 0.5])
+    tight, loose = np.diag([4e-6] * 6), np.diag([1e-4] * 6)  # 2 mm and 1 cm sigmas
+    a = truth @ se3_exp([0, 0, 0, 0.004, 0, 0])  # 4 mm off, trusted
+    b = truth @ se3_exp([0, 0, 0, -0.004, 0, 0])  # 4 mm the other way, trusted as much
+    fused, used = fuse_poses(a, [(a, tight), (b, tight)])
+    assert used.all()
+    assert _pose_error(truth, fused)[0] < 1e-6  # equal weights: the middle
+    # A loose measurement barely moves a tight one: weights 25 : 1.
+    fused, _ = fuse_poses(a, [(a, tight), (b, loose)])
+    np.testing.assert_allclose((invert_pose(a) @ fused)[0, 3], -0.008 / 26, atol=1e-6)
+    # One 10 cm away from the first (chi2 ~ 1250) is left out.
+    far = truth @ se3_exp([0, 0, 0, 0, 0.1, 0])
+    fused, used = fuse_poses(a, [(a, tight), (far, tight), (b, tight)])
+    assert used.tolist() == [True, False, True]
+    assert _pose_error(truth, fused)[0] < 1e-6
+
+
+# -- anchored keyframes in the RGB-D VO ----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def room_loop(simulated):
+    from iloco.recording import SessionReader
+    from iloco.types import RgbdFrame
+
+    # The same session as tests/odometry/test_rgbd_vo.py: rendered once per test run.
+    reader = SessionReader(simulated("room-loop", duration=10.0))
+    frames = [e for e in reader.events() if isinstance(e, RgbdFrame)]
+    return frames, reader.reference()
+
+
+def test_anchored_keyframes_keep_the_room_loop_accurate(room_loop):
+    """10 s of the simulated room loop, each new keyframe also tracked against the one before
+    the previous one: ATE <= 0.6 cm, drift <= 2.5 % per 0.5 m (measured 0.42 cm, 1.84 %;
+    the plain chain 0.45 cm, 1.80 %: 10 s has too few keyframes for the chain's random walk
+    to show, the 60 s gain is in bench/bench_vo.py)."""
+    from iloco.odometry.rgbd import RgbdOdometry
+
+    frames, reference = room_loop
+    vo = RgbdOdometry()
+    anchored = 0
+    for f in frames:
+        vo.process(f)
+        anchored += "anchor" in vo.timings
+    from iloco.eval import evaluate, relative_errors
+
+    ev = evaluate(reference, vo.trajectory())
+    ate = float(np.sqrt(np.mean(ev.ate_translation**2)))
+    drift = relative_errors(ev.reference, ev.aligned, 0.5, "m").drift_percent
+    assert ate <= 0.006, ate
+    assert drift <= 2.5, drift
+    assert anchored >= len(vo.keyframes) // 2  # most keyframes were anchored
+    assert len(vo._anchors) <= vo.config.keyframe_anchors
+
+
+def test_anchors_are_forgotten_after_a_loss(room_loop):
+    """Lost long enough to start a new map: its first keyframe's pose is a guess, so the
+    keyframes before the loss are no anchors for the ones after it."""
+    from iloco.odometry import TrackingState
+    from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig
+    from iloco.types import RgbdFrame
+
+    frames, _ = room_loop
+    vo = RgbdOdometry(replace(RgbdVoConfig(), reinit_after=0.05), fallback=None)
+    for f in frames[:90]:
+        vo.process(f)
+    assert len(vo._anchors) == vo.config.keyframe_anchors
+    # Frames from another part of the loop, right after: nothing matches, then a new map.
+    t = frames[89].t
+    states = []
+    for f in frames[290:296]:
+        t += 1 / 30
+        est = vo.process(RgbdFrame(t, f.intrinsics, f.colour, f.depth, f.confidence))
+        states.append(est.state)
+        if est.info.get("reinitialised"):
+            assert vo._anchors == []
+            break
+    assert TrackingState.LOST in states and est.info.get("reinitialised"), states

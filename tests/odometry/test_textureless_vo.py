@@ -1,0 +1,55 @@
+"""RGB-D VO through the simulator's ``textureless`` room (issue #5): plain walls, posters near
+the corners. Vision alone loses track on the plain wall; depth ICP carries it, and frames
+with only a few texture patches are solved jointly with the depth."""
+
+import numpy as np
+import pytest
+
+from iloco.eval import evaluate
+from iloco.odometry import TrackingState
+from iloco.odometry.rgbd import RgbdOdometry
+from iloco.types import RgbdFrame
+
+#: The first 10 s walk from the posters onto the plain wall and along it. Measured
+#: (60 s session, first 10 s): 13.2 cm ATE before the joint solve, 4.9 cm with it.
+DURATION = 10.0
+ATE_TOLERANCE = 0.08
+
+
+@pytest.fixture(scope="module")
+def textureless(simulated):
+    from iloco.recording import SessionReader
+
+    reader = SessionReader(simulated("textureless", duration=DURATION))
+    frames = [e for e in reader.events() if isinstance(e, RgbdFrame)]
+    return frames, reader.reference()
+
+
+def test_textureless_vo_tracks_through_the_plain_wall(textureless):
+    frames, reference = textureless
+    vo = RgbdOdometry()
+    estimates = [e for e in (vo.process(f) for f in frames) if e is not None]
+    assert len(estimates) == len(frames)
+    methods = [e.info.get("method") for e in estimates]
+    # The plain wall is there: vision fails on some frames and depth ICP takes them.
+    fallback = [e for e in estimates if e.info.get("method") == "fallback"]
+    assert len(fallback) >= 30, methods.count("fallback")
+    assert all(e.info.get("vision_failed") for e in fallback)
+    # Frames with a few texture patches were solved with the depth as well.
+    assert sum(bool(e.info.get("joint")) for e in estimates) >= 30
+    # Any loss is reported with its reason.
+    assert all(e.info.get("reason") for e in estimates if e.state is TrackingState.LOST)
+    ev = evaluate(reference, vo.trajectory())
+    ate = float(np.sqrt(np.mean(ev.ate_translation**2)))
+    assert ate <= ATE_TOLERANCE, ate
+
+
+def test_free_directions_are_those_the_alignment_left_uncertain():
+    from iloco.odometry.rgbd import _free_directions
+
+    # A wall facing the camera: translation along it (x, y) and roll (about z) are free.
+    cov = np.diag([1e-6, 1e-6, 0.5**2, 1e-6, 1.0, 1.0])
+    P = _free_directions(cov)
+    np.testing.assert_allclose(P, np.diag([0, 0, 1.0, 0, 1.0, 1.0]), atol=1e-9)
+    assert _free_directions(np.eye(6) * 1e-6).sum() == 0
+    assert _free_directions(None) is None
