@@ -22,8 +22,9 @@ reprojection and point-to-plane residuals in one robust Gauss-Newton): a few tex
 leave rotation and translation along the wall entangled, which the planes in view fix. Depth
 ICP holds to the constant-velocity prediction as a soft prior (a plain wall leaves directions
 it cannot see), keeps its keyframe until the camera has moved on, and after a degenerate
-alignment the prediction's velocity fades in the directions ICP could not see: those were
-predicted, not measured.
+alignment the prediction's velocity fades in the directions ICP could not see (toward the
+mean velocity of the frames that measured them: a walk goes on): those were predicted, not
+measured. Weak frames make a new keyframe only once they also see much less of it.
 
 World frame: the first keyframe's camera frame (or ``initial_pose`` when given): vision alone
 cannot know gravity.
@@ -138,6 +139,13 @@ class RgbdVoConfig:
     keyframe_overlap: float = 0.5
     #: ... or fewer inliers than this, or the camera moved/turned/waited this far from it.
     keyframe_min_inliers: int = 60
+    #: ... but on weak texture (a keyframe first tracked with few inliers) fewer than
+    #: ``keyframe_min_inliers`` makes a new keyframe only once the inliers also fell below
+    #: this fraction of the first frame's (None: always): otherwise every weak frame became
+    #: a keyframe, each adding its error to the chain. Textureless 60 s VO ATE: None
+    #: 13.0 cm (392 keyframes), 0.8 11.4 (312), 0.6 12.2 (272); with
+    #: ``degenerate_velocity_mean_tau`` 4 s: None 11.0, 0.8 10.3, 0.9 9.3 (322).
+    keyframe_weak_overlap: float | None = 0.9
     keyframe_translation: float = 0.3
     keyframe_rotation_deg: float = 15.0
     keyframe_interval: float = 3.0
@@ -154,6 +162,16 @@ class RgbdVoConfig:
     #: ... only in the directions the alignment left free (its covariance says which),
     #: not in those it measured (e.g. the walk toward the wall, the turn).
     degenerate_decay_free_only: bool = True
+    #: ... toward the mean velocity of the frames that measured it (non-degenerate ones;
+    #: exponential, this time constant in s; 0: toward rest). A walk's forward speed
+    #: holds through a plain wall, while its gait's sway (period ~0.5 s) averages out.
+    #: Textureless 60 s VO ATE (first 30 s / 60 s; with ``keyframe_weak_overlap`` 0.8):
+    #: rest 7.4 / 11.4 cm, 2 s 4.1 / 11.9, 4 s 4.2 / 10.3, 8 s 10.5 (0.9: 4 s 3.6 / 9.3;
+    #: room loop 1.24 -> 1.21 cm, fast turns 1.37 -> 1.38 cm; without it: rest
+    #: 8.2 / 13.0, 1 s 5.7 / 13.6, 2 s 5.0 / 11.7, 4 s 11.0). What is left is mostly
+    #: heading: 1-3 degrees lost on each plain-wall stretch (the turn about the wall's
+    #: normal is predicted too), which over 60 s outweighs the position error.
+    degenerate_velocity_mean_tau: float = 4.0
     #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
     #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
     fallback_speed_sigma: float = 0.3
@@ -397,6 +415,7 @@ class RgbdOdometry:
         self._last_t: float | None = None
         self._last_T: FloatArray | None = None
         self._velocity = np.zeros(6)  # body-frame twist (omega, v) per second
+        self._mean_velocity = np.zeros(6)  # its slow mean over measured frames
         self._lost_since: float | None = None
         self._last_degenerate = False
         self._free_projector: FloatArray | None = None  # see _free_directions
@@ -606,8 +625,9 @@ class RgbdOdometry:
             if cfg.degenerate_decay_free_only and P is not None:
                 # Only in the directions the alignment could not see: the others were
                 # measured (e.g. the walk toward a wall).
-                D = np.diag([_ROTATION_SCALE_M] * 3 + [1.0] * 3)
-                velocity = velocity - fade * np.linalg.solve(D, P @ (D @ velocity))
+                mean = cfg.degenerate_velocity_mean_tau > 0
+                target = self._mean_velocity if mean else np.zeros(6)
+                velocity = _fade_toward(velocity, target, P, fade)
             else:
                 velocity = velocity * (1.0 - fade)
         T_pred = _predict(self._last_T, velocity, dt)
@@ -980,6 +1000,9 @@ class RgbdOdometry:
         if dt > 1e-6:
             xi = se3_log(invert_pose(self._last_T) @ T_world) / dt
             self._velocity = xi
+            tau = self.config.degenerate_velocity_mean_tau
+            if tau > 0 and not self._last_degenerate:
+                self._mean_velocity += (1.0 - np.exp(-dt / tau)) * (xi - self._mean_velocity)
         self._last_T, self._last_t = T_world.copy(), t
 
     def _lost(self, prep: _FramePrep, T_pred: FloatArray, reason: str) -> PoseEstimate:
@@ -997,6 +1020,7 @@ class RgbdOdometry:
             self._kf = self._make_keyframe(prep, T_pred)
             self._last_T, self._last_t = T_pred.copy(), t
             self._velocity = np.zeros(6)
+            self._mean_velocity = np.zeros(6)
             self._lost_since = t
             info["reinitialised"] = True
             keyframe = True
@@ -1028,8 +1052,11 @@ class RgbdOdometry:
         if kf.first_inliers is None:
             kf.first_inliers = track.inliers
         dist, angle = relative_motion(np.eye(4), track.T_kf_from_cur)
+        too_few = track.inliers < cfg.keyframe_min_inliers
+        if too_few and cfg.keyframe_weak_overlap is not None:
+            too_few = track.inliers < cfg.keyframe_weak_overlap * (kf.first_inliers or 0)
         return (
-            track.inliers < cfg.keyframe_min_inliers
+            too_few
             or track.inliers < cfg.keyframe_overlap * (kf.first_inliers or track.inliers)
             or dist > cfg.keyframe_translation
             or np.degrees(angle) > cfg.keyframe_rotation_deg
@@ -1053,6 +1080,17 @@ def _free_directions(covariance: FloatArray | None, sigma: float = 0.1) -> Float
     lam, U = np.linalg.eigh(D @ np.asarray(covariance) @ D)
     free = U[:, lam > sigma**2]
     return free @ free.T
+
+
+def _fade_toward(
+    velocity: FloatArray, target: FloatArray, projector: FloatArray, fade: float
+) -> FloatArray:
+    """``velocity`` (6,) moved the fraction ``fade`` toward ``target`` in the directions of
+    ``projector`` (on ``(omega * _ROTATION_SCALE_M, v)``, :func:`_free_directions`) and
+    kept in the others: only what an alignment could not see was guessed."""
+    D = np.diag([_ROTATION_SCALE_M] * 3 + [1.0] * 3)
+    step = np.linalg.solve(D, projector @ (D @ (np.asarray(velocity) - target)))
+    return np.asarray(velocity, float) - fade * step
 
 
 def _to_colour_pixels(uv: FloatArray, K: Intrinsics, frame: RgbdFrame) -> FloatArray:

@@ -11,9 +11,11 @@ from iloco.odometry.rgbd import RgbdOdometry
 from iloco.types import RgbdFrame
 
 #: The first 10 s walk from the posters onto the plain wall and along it. Measured
-#: (60 s session, first 10 s): 13.2 cm ATE before the joint solve, 4.9 cm with it.
+#: (60 s session, first 10 s): 13.2 cm ATE before the joint solve, 4.9 cm with it. On this
+#: 10 s session: 4.3 cm with the velocity fading to rest on the plain wall, 1.25 cm fading
+#: toward the walk's mean velocity and fewer keyframes from weak frames.
 DURATION = 10.0
-ATE_TOLERANCE = 0.08
+ATE_TOLERANCE = 0.03
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +55,19 @@ def test_free_directions_are_those_the_alignment_left_uncertain():
     np.testing.assert_allclose(P, np.diag([0, 0, 1.0, 0, 1.0, 1.0]), atol=1e-9)
     assert _free_directions(np.eye(6) * 1e-6).sum() == 0
     assert _free_directions(None) is None
+
+
+def test_fading_moves_only_the_free_directions_toward_the_target():
+    from iloco.odometry.rgbd import _fade_toward, _free_directions
+
+    # A wall facing the camera leaves x, y translation and roll free; the walk toward it
+    # (z) and the other turns were measured and must not fade.
+    P = _free_directions(np.diag([1e-6, 1e-6, 0.5**2, 1.0, 1.0, 1e-6]))
+    velocity = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    target = np.array([9.0, 9.0, 0.1, 0.2, 0.1, 9.0])  # a mean walk along the wall
+    out = _fade_toward(velocity, target, P, 0.5)
+    np.testing.assert_allclose(out, [0.1, 0.2, 0.2, 0.3, 0.3, 0.6], atol=1e-12)
+    # Faded all the way, the free directions are the target's; toward rest, they stop.
+    free = [2, 3, 4]
+    np.testing.assert_allclose(_fade_toward(velocity, target, P, 1.0)[free], target[free])
+    np.testing.assert_allclose(_fade_toward(velocity, np.zeros(6), P, 1.0)[free], 0, atol=1e-12)
