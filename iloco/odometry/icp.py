@@ -292,6 +292,22 @@ def _rigid(T: FloatArray) -> FloatArray:
     return out
 
 
+def association_settings(cfg: IcpConfig) -> tuple[int, float]:
+    """The robust kernel's code for :func:`_accumulate` and the cosine of the largest normal
+    angle a pair may have."""
+    kernel = {"huber": 0, "tukey": 1, "none": 2}[cfg.robust]
+    return kernel, float(np.cos(np.deg2rad(cfg.max_normal_angle_deg)))
+
+
+def level_settings(cfg: IcpConfig, level: int) -> tuple[int, float, float]:
+    """Pixel stride, pair distance bound (m) and robust scale (m) at pyramid ``level``
+    (0 finest): a coarser level samples sparser pixels and starts further from the answer."""
+    stride = max(1, cfg.stride >> level)
+    max_d = cfg.max_distance * 2**level
+    robust_k = cfg.robust_scale * (3.0 if cfg.robust == "tukey" else 1.0) * 2**level
+    return stride, max_d, robust_k
+
+
 def icp_align_pyramids(
     ref: DepthPyramid,
     cur: DepthPyramid,
@@ -310,8 +326,7 @@ def icp_align_pyramids(
     cfg = config or IcpConfig()
     T = _rigid(T_ref_from_cur_init)
     prior = None if prior_information is None else (T.copy(), np.asarray(prior_information))
-    kernel = {"huber": 0, "tukey": 1, "none": 2}[cfg.robust]
-    cos_n = float(np.cos(np.deg2rad(cfg.max_normal_angle_deg)))
+    kernel, cos_n = association_settings(cfg)
     levels = min(len(ref.levels), len(cur.levels), cfg.levels)
     per_level = []
     cond = None
@@ -323,9 +338,7 @@ def icp_align_pyramids(
     for li in range(levels - 1, -1, -1):
         rl, cl = ref.levels[li], cur.levels[li]
         k = rl.intrinsics
-        stride = max(1, cfg.stride >> li)
-        max_d = cfg.max_distance * 2**li
-        robust_k = cfg.robust_scale * (3.0 if cfg.robust == "tukey" else 1.0) * 2**li
+        stride, max_d, robust_k = level_settings(cfg, li)
         iters = cfg.iterations[levels - 1 - li]
         done = 0
         for _ in range(iters):

@@ -276,16 +276,13 @@ def icp_depth_stages(ref, cur, config=None, weight: float = 1.0) -> list[tuple[D
     from iloco.odometry import icp
 
     cfg = config or icp.IcpConfig()
-    kernel = {"huber": 0, "tukey": 1, "none": 2}[cfg.robust]
-    cos_n = float(np.cos(np.deg2rad(cfg.max_normal_angle_deg)))
+    kernel, cos_n = icp.association_settings(cfg)
     levels = min(len(ref.levels), len(cur.levels), cfg.levels)
     stages: list[tuple[DepthTerms, int]] = []
     for li in range(levels - 1, -1, -1):
         rl, cl = ref.levels[li], cur.levels[li]
         k = rl.intrinsics
-        stride = max(1, cfg.stride >> li)
-        max_d = cfg.max_distance * 2**li
-        robust_k = cfg.robust_scale * (3.0 if cfg.robust == "tukey" else 1.0) * 2**li
+        stride, max_d, robust_k = icp.level_settings(cfg, li)
 
         def terms(T, rl=rl, cl=cl, k=k, stride=stride, max_d=max_d, robust_k=robust_k):
             H, b, n, sum_w, sum_wr2, _ = icp._accumulate(
