@@ -51,3 +51,18 @@ def simulated(tmp_path_factory):
         return cache[options]
 
     return get
+
+
+@pytest.fixture(scope="session")
+def simulated_frames(simulated):
+    """A function giving a simulated session's colour + depth frames and its ground truth,
+    ``(frames, reference)``; the session is :func:`simulated`'s (rendered once per run)."""
+    from iloco.recording import SessionReader
+    from iloco.types import RgbdFrame
+
+    def load(scenario: str = "room-loop", **kwargs):
+        reader = SessionReader(simulated(scenario, **kwargs))
+        frames = [e for e in reader.events() if isinstance(e, RgbdFrame)]
+        return frames, reader.reference()
+
+    return load

@@ -177,14 +177,9 @@ def test_fuse_poses_weighs_by_information_and_gates_outliers():
 
 
 @pytest.fixture(scope="module")
-def room_loop(simulated):
-    from iloco.recording import SessionReader
-    from iloco.types import RgbdFrame
-
+def room_loop(simulated_frames):
     # The same session as tests/odometry/test_rgbd_vo.py: rendered once per test run.
-    reader = SessionReader(simulated("room-loop", duration=10.0))
-    frames = [e for e in reader.events() if isinstance(e, RgbdFrame)]
-    return frames, reader.reference()
+    return simulated_frames("room-loop", duration=10.0)
 
 
 def test_anchored_keyframes_keep_the_room_loop_accurate(room_loop):

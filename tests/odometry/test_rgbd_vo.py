@@ -178,12 +178,8 @@ def _run(vo, events):
 
 
 @pytest.fixture(scope="module")
-def room_loop(simulated):
-    from iloco.recording import SessionReader
-
-    reader = SessionReader(simulated("room-loop", duration=10.0))
-    frames = [e for e in reader.events() if isinstance(e, RgbdFrame)]
-    return frames, reader.reference()
+def room_loop(simulated_frames):
+    return simulated_frames("room-loop", duration=10.0)
 
 
 def test_room_loop_vo_accuracy(room_loop):

@@ -8,7 +8,6 @@ import pytest
 from iloco.eval import evaluate
 from iloco.odometry import TrackingState
 from iloco.odometry.rgbd import RgbdOdometry
-from iloco.types import RgbdFrame
 
 #: The first 10 s walk from the posters onto the plain wall and along it. Measured
 #: (60 s session, first 10 s): 13.2 cm ATE before the joint solve, 4.9 cm with it. On this
@@ -19,12 +18,8 @@ ATE_TOLERANCE = 0.03
 
 
 @pytest.fixture(scope="module")
-def textureless(simulated):
-    from iloco.recording import SessionReader
-
-    reader = SessionReader(simulated("textureless", duration=DURATION))
-    frames = [e for e in reader.events() if isinstance(e, RgbdFrame)]
-    return frames, reader.reference()
+def textureless(simulated_frames):
+    return simulated_frames("textureless", duration=DURATION)
 
 
 def test_textureless_vo_tracks_through_the_plain_wall(textureless):
