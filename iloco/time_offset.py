@@ -296,13 +296,19 @@ def estimate_time_offset(
     return tracker.estimate()
 
 
-def grid_period(stamps: ArrayLike, rel_search: float = 0.15, steps: int = 601):
+def grid_period(
+    stamps: ArrayLike, rel_search: float = 0.15, steps: int = 601, min_resultant: float = 0.35
+):
     """(period, phase) of the regular grid that jittered stamps come from, or None.
 
     Each candidate period (around the median difference) wraps the stamps onto a circle; the
     grid's is where they bunch most (the largest mean resultant), whatever the jitter (up to
-    about half a period either way) and however many frames were dropped. ``phase``: the
-    grid's offset from the first stamp, in ``(-period / 2, period / 2]``.
+    about half a period either way). ``phase``: the grid's offset from the first stamp, in
+    ``(-period / 2, period / 2]``. None when even the best candidate's stamps do not bunch
+    (resultant below ``min_resultant``; 60 stamps at random phases give ~0.13, the
+    simulator's 20-40 ms send delays on a 30 Hz grid 0.5): when many frames are missing
+    (a live session dropping half of them while it is behind) the median difference is not
+    near the camera's period, and a grid fitted there would move stamps by up to half of it.
     """
     st = np.asarray(stamps, dtype=float)
     if st.ndim != 1 or st.size < 3:
@@ -315,6 +321,8 @@ def grid_period(stamps: ArrayLike, rel_search: float = 0.15, steps: int = 601):
     periods = p0 * np.linspace(1.0 - rel_search, 1.0 + rel_search, steps)
     z = np.exp(2j * np.pi * x[None, :] / periods[:, None]).mean(axis=1)
     k = int(np.argmax(np.abs(z)))
+    if abs(z[k]) < min_resultant:
+        return None
     period = float(periods[k])
     phase = float(np.angle(z[k]) / (2 * np.pi) * period)
     return period, phase

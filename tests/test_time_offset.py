@@ -173,6 +173,17 @@ def test_frame_clock_removes_send_jitter() -> None:
     np.testing.assert_allclose(out[:59], stamps[:59])  # causal: raw until the grid is known
 
 
+def test_frame_clock_never_moves_stamps_when_half_the_frames_are_missing() -> None:
+    """A live session that drops half the frames from the start (it is behind): no grid is
+    found near the median difference, and the stamps pass through (within the send jitter of
+    capture + the mean delay) instead of being moved by up to half a fitted period."""
+    for seed in range(3):
+        capture, stamps = _jittered_stamps(seed, n=600, drop=0.5)
+        clock = FrameClock()
+        out = np.array([clock.capture(s) for s in stamps])
+        assert np.abs(out - capture - 0.03).max() <= 0.0101
+
+
 def test_frame_clock_restarts_on_a_new_clock() -> None:
     capture, stamps = _jittered_stamps(4, n=400, drop=0.0)
     stamps[200:] += 15.5 / 30  # a stall: the stream resumes half a second later, off the grid
