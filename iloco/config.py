@@ -81,10 +81,25 @@ class SmootherConfig(_Model):
     #: Every front-end keyframe is a smoother keyframe, and so is the first frame this long
     #: (s) after the last one: 10 Hz whatever the camera's rate (30 Hz simulator, 60 Hz Stray).
     keyframe_interval_s: float = Field(0.1, gt=0)
-    #: Floors on the front end's relative-pose sigmas (rad, m): its covariances come from
-    #: one frame's residuals and do not know the keyframe map's own error.
+    #: Floors on the front end's relative-pose sigmas (rad, m), added to its covariance: depth
+    #: ICP's covariances come from one frame's residuals and do not know the keyframe map's
+    #: own error (Stray 16 s: fused ATE 4.82 cm with them, 5.59 without).
     min_sigma_rotation: float = 0.002
     min_sigma_translation: float = 0.003
+    #: The RGB-D VO front end's own (``front_end`` "vo"): the longest smoother-keyframe spacing
+    #: (s) ... 10 Hz still: at 1 s (smoother keyframes at the VO's keyframes only) room-loop
+    #: 60 s with app stamps is better (fused ATE 0.85 cm against 0.89; translation at 20-60 s
+    #: 0.44-2.53 cm against 0.83-2.64; yaw at most 0.12 deg against 0.35), but EuRoC's static
+    #: start then drifts 17.5 mm online (2.4 at 0.1 s): its shaking IMU cannot carry a second.
+    vo_keyframe_interval_s: float = Field(0.1, gt=0)
+    #: ... and floors that leave its covariance as it is: that covariance is consistent with
+    #: the VO's errors (room-loop keyframes: NEES 3.1 of 3 in rotation, 2.4 of 3 in
+    #: translation, 8.0 of 6 together) and knows how rotation and lateral translation trade
+    #: (correlation 0.96 claimed and measured). The ICP floors made it 6x too cautious and cut
+    #: that correlation to ~0.4, so the gyro's exact rotations could no longer correct the
+    #: lateral translation (3.0 -> 0.5 mm per keyframe given the rotation).
+    vo_min_sigma_rotation: float = 1e-4
+    vo_min_sigma_translation: float = 1e-4
     #: Scale on the front end's covariance.
     covariance_scale: float = Field(1.0, gt=0)
 

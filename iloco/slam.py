@@ -35,12 +35,14 @@ times keep their order): the smoother always uses the current estimate. At the e
 frame of the final trajectory is stamped with the final estimate.
 
 **Fusion.** Smoother keyframes are the front end's keyframes plus the first frame
-``smoother.keyframe_interval_s`` after the last keyframe. A keyframe gets the front end's own
-measurement ``T_ref_from_cam`` (with its covariance, floored) when its reference is a smoother
-keyframe still in the window, else the composition of the front end's poses since the previous
-keyframe. The smoother's relative estimates between consecutive keyframes become the global
-:class:`~iloco.backend.pose_graph.PoseGraph`'s odometry (``pose_graph.delay_keyframes`` late,
-when they are well smoothed); :meth:`Slam.add_loop` is where loop closures come in.
+``smoother.keyframe_interval_s`` after the last keyframe (``vo_keyframe_interval_s`` behind the
+RGB-D VO, whose covariance keeps its own small floors: :class:`iloco.config.SmootherConfig`).
+A keyframe gets the front end's own measurement ``T_ref_from_cam`` (with its covariance,
+floored) when its reference is a smoother keyframe still in the window, else the composition
+of the front end's poses since the previous keyframe. The smoother's relative estimates
+between consecutive keyframes become the global :class:`~iloco.backend.pose_graph.PoseGraph`'s
+odometry (``pose_graph.delay_keyframes`` late, when they are well smoothed);
+:meth:`Slam.add_loop` is where loop closures come in.
 
 **Estimates.** Every frame gives one (``info["phase"]``: "warmup", then "fused"); once fusing,
 every IMU sample gives one too (``"imu"``): the latest fused frame carried forward by the
@@ -148,6 +150,22 @@ def _fit_velocity(t: FloatArray, p: FloatArray) -> FloatArray:
     A = np.stack([np.ones_like(t), t - t[0]], axis=1)
     coef, *_ = np.linalg.lstsq(A, p, rcond=None)
     return coef[1]
+
+
+def combine_bias_priors(
+    mean: FloatArray, sigma: FloatArray, prior_sigma: float
+) -> tuple[FloatArray, FloatArray]:
+    """A measured gyro bias (per-axis ``mean`` +- ``sigma``) and a prior of zero +-
+    ``prior_sigma``, information-weighted: the bias of a rate the device already corrects.
+
+    Without it a still start's mean of CoreMotion's ``rotationRate`` (its white noise only)
+    becomes the bias (simulator room-loop, app stamps: 3e-4 rad/s about the vertical, fused
+    yaw 0.79 deg at 60 s against the gyro alone's 0.57).
+    """
+    m = np.asarray(mean, dtype=float)
+    s2 = np.asarray(sigma, dtype=float) ** 2
+    p2 = float(prior_sigma) ** 2
+    return m * p2 / (p2 + s2), np.sqrt(s2 * p2 / (s2 + p2))
 
 
 def _slerp_rotations(t_knots: FloatArray, R: FloatArray, t_query: FloatArray) -> FloatArray:
@@ -558,8 +576,17 @@ class Slam:
         R_fe_dev = T_fe[:, :3, :3] @ self._T_cam_from_dev[:3, :3]
 
         still = self._still_window()
+        is_still = still is not None
         gyro_bias = None if still is None else still[0]
-        info: dict = {"start": "still" if gyro_bias is not None else "moving", "t0": float(t0)}
+        if self.gravity_removed:
+            # CoreMotion's rotationRate comes with its bias removed: a prior at zero.
+            prior = self.imu_params.corrected_gyro_bias_sigma
+            if still is None:
+                still = (np.zeros(3), np.full(3, max(prior, 1e-9)))
+            else:
+                still = combine_bias_priors(still[0], still[1], prior)
+            gyro_bias = still[0]
+        info: dict = {"start": "still" if is_still else "moving", "t0": float(t0)}
         # Velocity in the front end's world: a line through its first positions.
         win_v = ok & (t_c <= t0 + cfg.init.velocity_window_s)
         v_fe = _fit_velocity(t_c[win_v], T_fe[win_v, :3, 3])
@@ -611,7 +638,7 @@ class Slam:
             T_world_dev0,
             v_world=v0,
             bias_gyro=np.zeros(3) if gyro_bias is None else gyro_bias,
-            sigma_velocity=0.05 if gyro_bias is not None else 0.2,
+            sigma_velocity=0.05 if is_still else 0.2,
             # A still start knows the gyro bias to the mean's error (about the vertical
             # nothing else does: without it, vision's slow heading errors become a bias).
             sigma_bias_gyro=self.config.smoother.sigma_bias_gyro if still is None else still[1],
@@ -660,11 +687,26 @@ class Slam:
             del self._kf_by_stamp[oldest]
         self.stats.keyframes += 1
 
+    @property
+    def _vo_front_end(self) -> bool:
+        return getattr(self._front, "mode", None) == "vo"
+
+    def _keyframe_interval(self) -> float:
+        """Smoother keyframes' longest spacing (s): the VO front end's own setting for it."""
+        s = self.config.smoother
+        return s.vo_keyframe_interval_s if self._vo_front_end else s.keyframe_interval_s
+
     def _floored(self, cov: FloatArray | None) -> FloatArray | None:
+        """The front end's covariance as the smoother takes it: scaled, plus the floors
+        (the VO's own, which leave its rotation-translation correlation, or ICP's)."""
         if cov is None:
             return None
         s = self.config.smoother
-        floor = np.diag([s.min_sigma_rotation**2] * 3 + [s.min_sigma_translation**2] * 3)
+        if self._vo_front_end:
+            rot, trans = s.vo_min_sigma_rotation, s.vo_min_sigma_translation
+        else:
+            rot, trans = s.min_sigma_rotation, s.min_sigma_translation
+        floor = np.diag([rot**2] * 3 + [trans**2] * 3)
         return s.covariance_scale * np.asarray(cov, float) + floor
 
     def _fuse_frame(self, rec: _FrameRecord, clock: dict, replay: bool = False) -> PoseEstimate:
@@ -678,7 +720,7 @@ class Slam:
         last = self._keyframes[-1]
         tracked = est.state in (TrackingState.OK, TrackingState.RECOVERED)
         # 0.9: stamps jitter (the app's send times), and a keyframe one frame late is a waste.
-        due = t - last.t >= 0.9 * self.config.smoother.keyframe_interval_s
+        due = t - last.t >= 0.9 * self._keyframe_interval()
         want_kf = est.keyframe or due
         is_kf = want_kf and t > last.t + 1e-3
         state_value = "fused"

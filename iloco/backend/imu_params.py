@@ -79,6 +79,11 @@ class ImuParams:
     accel_bias_walk: float  #: m/s^3/sqrt(Hz)
     #: Error of integrating velocity into position (m/s/sqrt(Hz)); GTSAM's examples use 1e-4.
     integration_sigma: float = 1e-4
+    #: What is left of the gyro bias in a rate the device has already corrected (CoreMotion's
+    #: ``rotationRate``, which gravity-removed input comes with), rad/s: the prior on the bias
+    #: about zero. A still start's mean gyro is no better: of a corrected rate it measures only
+    #: the white noise's mean (1 s of the simulator's: ~3e-4 rad/s, 1 deg of yaw a minute).
+    corrected_gyro_bias_sigma: float = 0.05
 
     def __post_init__(self) -> None:
         values = (
@@ -87,6 +92,7 @@ class ImuParams:
             self.accel_noise,
             self.accel_bias_walk,
             self.integration_sigma,
+            self.corrected_gyro_bias_sigma,
         )
         if not all(np.isfinite(v) and v > 0 for v in values):
             raise ValueError(f"IMU noise figures must be positive and finite, got {values}")
@@ -100,6 +106,7 @@ class ImuParams:
             self.accel_noise * factor,
             self.accel_bias_walk * factor,
             self.integration_sigma,
+            self.corrected_gyro_bias_sigma * factor,
         )
 
     def preintegration(self, gravity_removed: bool = False) -> gtsam.PreintegrationCombinedParams:
@@ -145,6 +152,8 @@ SIM_PHONE = ImuParams(
     gyro_bias_walk=3.9e-5,
     accel_noise=4.0e-3,
     accel_bias_walk=6.0e-3,
+    # The simulated CoreMotion removes the bias exactly (``rotation_rate = raw - bias``).
+    corrected_gyro_bias_sigma=1e-5,
 )
 
 #: A real iPhone: datasheet figures of its MEMS class, inflated (see the module docstring).
@@ -154,4 +163,6 @@ IPHONE = ImuParams(
     gyro_bias_walk=1.0e-4,
     accel_noise=1.5e-2,
     accel_bias_walk=1.0e-2,
+    # CoreMotion's bias estimate is good to about 0.1 deg/s once it has settled.
+    corrected_gyro_bias_sigma=2e-3,
 )
