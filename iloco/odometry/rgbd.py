@@ -26,6 +26,13 @@ alignment the prediction's velocity fades in the directions ICP could not see (t
 mean velocity of the frames that measured them: a walk goes on): those were predicted, not
 measured. Weak frames make a new keyframe only once they also see much less of it.
 
+A frame that vision cannot track against its keyframe is tried against the previous frame
+and the last few keyframes (relocalisation) before the fallback or a loss; when one of them
+tracks it well, it becomes the keyframe. A weak visual pose that ICP from the prediction
+contradicts is checked by ICP from the visual pose too: ICP converges only near its start.
+A caller with a gyro may pass the rotation since the previous frame
+(``process(frame, rotation_hint=R)``, :func:`gyro_rotation`): the prediction takes it.
+
 World frame: the first keyframe's camera frame (or ``initial_pose`` when given): vision alone
 cannot know gravity.
 """
@@ -39,7 +46,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.geometry import invert_pose, se3_exp, se3_log
+from iloco.geometry import invert_pose, se3_exp, se3_log, so3_exp
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
 from iloco.odometry.features import (
     Features,
@@ -119,6 +126,10 @@ class RgbdVoConfig:
     #: 3.43 cm at 70-150, 3.05 at 40); fewer checks are also cheaper (each is a whole ICP).
     weak_inliers: int = 40
     weak_chi2: float = 22.5
+    #: When ICP from the prediction disagrees with a weak visual pose, ICP is also run from
+    #: the visual pose: a wide step outside ICP's basin (Kinect: 0.4 m, 25 deg, the motion
+    #: model's prior pinning ICP near the prediction) overruled correct vision.
+    weak_check_from_vision: bool = True
     #: A visual pose from fewer inliers than this is solved again together with depth ICP
     #: (:mod:`iloco.odometry.joint`: reprojection and point-to-plane residuals in one robust
     #: Gauss-Newton), so that the wall's depth fixes the directions a few clustered texture
@@ -194,6 +205,22 @@ class RgbdVoConfig:
     anchor_chi2: float = 22.5
     #: The anchors' tracks solved jointly with depth ICP as weak tracks are (``joint_inliers``).
     anchor_joint: bool = True
+    #: Relocalisation: when vision fails against the keyframe (too few matches or inliers,
+    #: no pose hypothesis), the frame is tracked against the previous tracked frame and then
+    #: the last ``relocalise_keyframes`` keyframes (newest first) before the fallback gets it
+    #: or the frame is lost; the first that tracks makes this frame a keyframe (the old one
+    #: no longer overlaps it). Wide baselines need it: a frame tracked but not made a
+    #: keyframe leaves the next one matched against a view it barely overlaps.
+    relocalise: bool = True
+    relocalise_keyframes: int = 2
+    #: Guided matching window (px) when the caller gives a rotation hint (the gyro's rotation
+    #: since the previous frame): the prediction is then wrong only by the translation.
+    #: Fast-turns 60 s VO ATE (bench/bench_vo_gyro.py): no hint 1.39 cm; hint with 20 px
+    #: 1.41 cm (inliers p10 80); hint with 30 px 1.09 cm (p10 75). No losses in any.
+    hint_gate_px: float = 30.0
+    #: A relocalised track replaces the keyframe: it needs this many inliers (weak ones
+    #: would make every frame on a plain wall a keyframe, each adding its error).
+    relocalise_min_inliers: int = 60
 
 
 @dataclass
@@ -305,9 +332,62 @@ def _depth_at_kernel(ud, vd, depth, conf, min_conf, min_depth, max_depth, edge):
     return out
 
 
-def _predict(T_prev: FloatArray, xi: FloatArray, dt: float) -> FloatArray:
-    """Constant-velocity prediction: ``T_prev exp(xi dt)`` with body-frame velocity ``xi``."""
-    return T_prev @ se3_exp(xi * dt)
+def _predict(
+    T_prev: FloatArray, xi: FloatArray, dt: float, R_prev_from_cur: FloatArray | None = None
+) -> FloatArray:
+    """Constant-velocity prediction: ``T_prev exp(xi dt)`` with body-frame velocity ``xi``;
+    with a measured rotation ``R_prev_from_cur`` (the gyro's) it replaces the predicted
+    rotation, and the translation stays constant velocity's."""
+    step = se3_exp(xi * dt)
+    if R_prev_from_cur is not None:
+        step[:3, :3] = R_prev_from_cur
+    return T_prev @ step
+
+
+def gyro_rotation(
+    times: FloatArray,
+    rates: FloatArray,
+    t0: float,
+    t1: float,
+    bias: FloatArray | None = None,
+    R_cam_from_dev: FloatArray | None = None,
+) -> FloatArray:
+    """The camera's rotation ``R_cam(t0)_from_cam(t1)`` from gyro samples: a rotation hint
+    for :meth:`RgbdOdometry.process`.
+
+    ``times`` (N,) and ``rates`` (N, 3) rad/s in the device frame, on the frames' clock; each
+    rate, less ``bias``, holds from its sample until the next (the last one until ``t1``;
+    the one before ``t0`` from ``t0``). ``R_cam_from_dev`` turns the device rotation into
+    camera axes (``R_cam R_dev R_cam^T``; identity when None).
+    """
+    times = np.asarray(times, dtype=float)
+    rates = np.asarray(rates, dtype=float).reshape(-1, 3)
+    b = np.zeros(3) if bias is None else np.asarray(bias, dtype=float)
+    R = np.eye(3)
+    ends = np.append(times[1:], np.inf)
+    for k in range(len(times)):
+        start, end = max(times[k], t0), min(ends[k], t1)
+        if end > start:
+            R = R @ so3_exp((rates[k] - b) * (end - start))
+    if R_cam_from_dev is None:
+        return R
+    C = np.asarray(R_cam_from_dev, dtype=float)
+    return C @ R @ C.T
+
+
+def _reference_keyframe(prep: _FramePrep, T_world: FloatArray, config: RgbdVoConfig) -> _Keyframe:
+    """A frame as a tracking reference (its features with depth, indexed), not a keyframe."""
+    has = np.isfinite(prep.depth)
+    feats = prep.features.subset(np.flatnonzero(has))
+    return _Keyframe(
+        prep.frame.t,
+        T_world.copy(),
+        prep.frame,
+        prep.K,
+        feats,
+        prep.points[has],
+        LshIndex(feats.descriptors, config.match),
+    )
 
 
 class IcpAligner:
@@ -421,6 +501,15 @@ class RgbdOdometry:
         self._free_projector: FloatArray | None = None  # see _free_directions
         self._fallback_prev: tuple[float, FloatArray] | None = None
         self._fallback_now: tuple[float, FloatArray] | None = None
+        #: Relocalisation references: keyframes before the current one (newest last), and
+        #: the last tracked frame (made a reference only when needed).
+        self._recent: list[_Keyframe] = []
+        self._prev: tuple[_FramePrep, FloatArray] | None = None
+        self._prev_ref: _Keyframe | None = None
+        #: The rotation hints' product since the last placed frame (camera at ``_last_t``
+        #: from this camera); None when a frame in between came without one.
+        self._hint_R: FloatArray | None = None
+        self._gate_px = self.config.gate_px  # this frame's guided window
         #: Per-stage seconds of the last frame (for benchmarks).
         self.timings: dict[str, float] = {}
         self.keyframes: list[float] = []
@@ -432,10 +521,20 @@ class RgbdOdometry:
 
     # -- the Odometry protocol ------------------------------------------------------------
 
-    def process(self, event: Event) -> PoseEstimate | None:
-        """Track one frame; IMU samples are ignored (this front end is vision only)."""
+    def process(self, event: Event, rotation_hint: FloatArray | None = None) -> PoseEstimate | None:
+        """Track one frame; IMU samples are ignored (this front end is vision only).
+
+        ``rotation_hint``: optional ``R_prev_from_cur`` (3x3), the rotation of this frame's
+        camera in the camera of the previous frame given to :meth:`process`, e.g. the gyro
+        integrated between the two frames (bias-corrected, in camera axes). The prediction
+        then takes its rotation from it (translation still from constant velocity) and
+        guided matching searches a smaller window (``hint_gate_px``): a fast turn that
+        constant velocity mispredicts by tens of pixels is predicted to a few. Hints of
+        frames that were lost are chained until a frame is placed again.
+        """
         if not isinstance(event, RgbdFrame):
             return None
+        self._take_hint(rotation_hint)
         self.timings = {}
         self.last_inlier_pixels = None
         frame = event
@@ -578,6 +677,9 @@ class RgbdOdometry:
         n_anchors = self.config.keyframe_anchors
         if n_anchors > 0 and old is not None and old.visual and self._lost_since is None:
             self._anchors = [*self._anchors, old][-n_anchors:]
+        n_recent = self.config.relocalise_keyframes if self.config.relocalise else 0
+        if n_recent > 0 and old is not None and old.visual:
+            self._recent = [*self._recent, old][-n_recent:]
         self.keyframes.append(prep.frame.t)
         return kf
 
@@ -589,6 +691,7 @@ class RgbdOdometry:
             return None  # nothing to anchor a map on yet
         self._kf = self._make_keyframe(prep, self._T0)
         self._last_t, self._last_T = prep.frame.t, self._T0.copy()
+        self._placed()
         self._times.append(prep.frame.t)
         self._poses.append(self._T0.copy())
         return PoseEstimate(
@@ -604,6 +707,22 @@ class RgbdOdometry:
     def has_fallback(self) -> bool:
         """Whether frames vision cannot track have somewhere to go (ICP or another aligner)."""
         return self._fallback is not None or self._fallback_odometry is not None
+
+    # -- rotation hints -------------------------------------------------------------------
+
+    def _take_hint(self, rotation_hint: FloatArray | None) -> None:
+        """Chain this frame's hint onto those since the last placed frame (or break it)."""
+        if rotation_hint is None or self._hint_R is None:
+            self._hint_R = None
+            return
+        R = np.asarray(rotation_hint, dtype=float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise ValueError(f"rotation_hint must be a finite 3x3 rotation, got {R.shape}")
+        self._hint_R = self._hint_R @ R
+
+    def _placed(self) -> None:
+        """A pose was placed at ``_last_t``: hints start again from it."""
+        self._hint_R = np.eye(3)
 
     # -- tracking -------------------------------------------------------------------------
 
@@ -630,9 +749,16 @@ class RgbdOdometry:
                 velocity = _fade_toward(velocity, target, P, fade)
             else:
                 velocity = velocity * (1.0 - fade)
-        T_pred = _predict(self._last_T, velocity, dt)
+        hint = self._hint_R
+        T_pred = _predict(self._last_T, velocity, dt, hint)
         T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_pred
         trusted = self._lost_since is None
+        # While lost, the prediction still guides matching when the gyro measured the turn
+        # (the translation is then constant velocity's, decayed: the wider window).
+        guide = trusted or hint is not None
+        # The gyro's rotation leaves only the translation to predict: a smaller window.
+        self._gate_px = cfg.hint_gate_px if hint is not None and trusted else cfg.gate_px
+        relocalised = ""
 
         reasons: list[str] = []
         track: _Track | None = None
@@ -644,10 +770,14 @@ class RgbdOdometry:
         elif not kf.visual:
             reasons.append("keyframe has no visual map")
         else:
-            track, why = self._track_visual(prep, kf, T_kf_from_pred, trusted)
+            track, why = self._track_visual(prep, kf, T_kf_from_pred, guide)
             if track is None:
                 reasons.append(why)
-            else:
+                found = self._relocalise(prep, T_pred, guide)
+                if found is not None:
+                    kf, track, relocalised = found
+                    T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_pred
+            if track is not None:
                 # Wrong matches on weak texture can give a confident but absurd pose: then
                 # the fallback gets its chance before the frame is declared lost.
                 implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
@@ -684,6 +814,10 @@ class RgbdOdometry:
         info["method"] = track.method
         if reasons:
             info["vision_failed"] = "; ".join(reasons)
+        if relocalised and track.method == "vo":
+            info["relocalised"] = relocalised
+        if hint is not None:
+            info["rotation_hint"] = True
         if state is TrackingState.RECOVERED:
             info["lost_for_s"] = t - self._lost_since
         self._lost_since = None
@@ -703,17 +837,68 @@ class RgbdOdometry:
             inliers=track.inliers,
             info=info,
         )
-        if self._needs_keyframe(prep, kf, track, t):
+        # A frame relocalised against another reference becomes the keyframe: the old one
+        # no longer tracks, so later frames match this newest view.
+        if (relocalised and track.method == "vo") or self._needs_keyframe(prep, kf, track, t):
             self._kf = self._make_keyframe(prep, T_world, track)
             # The keyframe's pose may have been refined from the keyframes before it.
             estimate = replace(
                 estimate, keyframe=True, T_world_from_cam=self._kf.T_world_from_kf.copy()
             )
+        self._remember_previous(prep, estimate.T_world_from_cam)
         clock("keyframe")
         return estimate
 
+    # -- relocalisation -------------------------------------------------------------------
+
+    def _remember_previous(self, prep: _FramePrep, T_world: FloatArray) -> None:
+        """Keep the frame just tracked as a relocalisation reference for the next one."""
+        if not self.config.relocalise:
+            return
+        can_see = prep.frame.colour is not None and np.isfinite(prep.depth).sum() >= max(
+            self.config.min_inliers, 1
+        )
+        self._prev = (prep, T_world.copy()) if can_see else None
+        self._prev_ref = None
+
+    def _relocalisation_references(self) -> list[tuple[str, _Keyframe]]:
+        """Where a frame that failed against the keyframe is tried next: the previous tracked
+        frame (nearest in time), then recent keyframes, newest first."""
+        cfg = self.config
+        kf = self._kf
+        refs: list[tuple[str, _Keyframe]] = []
+        if self._prev is not None and kf is not None and self._prev[0].frame.t != kf.t:
+            if self._prev_ref is None:
+                prep, T = self._prev
+                self._prev_ref = _reference_keyframe(prep, T, cfg)
+            refs.append(("previous frame", self._prev_ref))
+        seen = {kf.t} if kf is not None else set()
+        recent = self._recent[-cfg.relocalise_keyframes :] if cfg.relocalise_keyframes else []
+        for old in reversed(recent):
+            if old.visual and old.t not in seen and old.t not in {r.t for _, r in refs}:
+                refs.append(("keyframe", old))
+        return refs
+
+    def _relocalise(
+        self, prep: _FramePrep, T_pred: FloatArray, guide: bool
+    ) -> tuple[_Keyframe, _Track, str] | None:
+        """Vision failed against the keyframe: track against the other references
+        (:meth:`_relocalisation_references`); the first plausible track wins, with its
+        reference and which one it was. (Frames without texture never get here.)"""
+        if not self.config.relocalise:
+            return None
+        for name, ref in self._relocalisation_references():
+            T_ref_from_pred = invert_pose(ref.T_world_from_kf) @ T_pred
+            track, _ = self._track_visual(prep, ref, T_ref_from_pred, guide)
+            if track is None or track.inliers < self.config.relocalise_min_inliers:
+                continue
+            if self._implausible(ref.T_world_from_kf @ track.T_kf_from_cur, prep.frame.t):
+                continue
+            return ref, track, name
+        return None
+
     def _track_visual(
-        self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray, trusted: bool
+        self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray, guide: bool
     ) -> tuple[_Track | None, str]:
         cfg = self.config
         clock = _Clock(self.timings)
@@ -724,10 +909,10 @@ class RgbdOdometry:
         feats = prep.features
         pairs = np.zeros((0, 2), np.int64)
         guided = False
-        if cfg.guided and trusted:
+        if cfg.guided and guide:
             T_pred_from_kf = invert_pose(T_kf_from_pred)
             uv_pred = _project(T_pred_from_kf, kf.points, K)
-            pairs = self._guided_pairs(feats, kf, uv_pred)
+            pairs = self._guided_pairs(feats, kf, uv_pred, self._gate_px)
             guided = len(pairs) >= 2 * cfg.min_inliers
         if not guided:
             pairs = match(feats.descriptors, kf.index, config=cfg.match)
@@ -825,14 +1010,16 @@ class RgbdOdometry:
             "",
         )
 
-    def _guided_pairs(self, feats: Features, kf: _Keyframe, uv_pred: FloatArray) -> NDArray:
+    def _guided_pairs(
+        self, feats: Features, kf: _Keyframe, uv_pred: FloatArray, gate_px: float
+    ) -> NDArray:
         """Matches within ``gate_px`` of each map point's predicted pixel (exact distances)."""
         cfg = self.config
         assert kf.features is not None
         if np.isfinite(uv_pred).all(axis=1).sum() < cfg.min_inliers:
             return np.zeros((0, 2), np.int64)
         return guided_match(
-            feats.uv, feats.descriptors, uv_pred, kf.features.descriptors, cfg.gate_px, cfg.match
+            feats.uv, feats.descriptors, uv_pred, kf.features.descriptors, gate_px, cfg.match
         )
 
     def _check_weak_vision(
@@ -864,6 +1051,29 @@ class RgbdOdometry:
         if not np.isfinite(chi2) or chi2 <= cfg.weak_chi2:
             vision.info["weak_chi2"] = chi2
             return None
+        if cfg.weak_check_from_vision:
+            # ICP converges only near its start: a wide step the prediction missed leaves it
+            # in another minimum. Started from vision's pose (no prior), the depth either
+            # stays there (vision stands) or finds a better fit (which then replaces vision).
+            from_vision = self._fallback(kf.frame, prep.frame, vision.T_kf_from_cur, None)
+            if from_vision is not None:
+                T_v, cov_v, info_v = from_vision
+                # More of the depth matched within the gates, at a like residual: the
+                # better alignment (a pinned one matches little, at a small residual).
+                better = info_v.get("inliers", 0) >= icp_track.info.get(
+                    "inliers", 0
+                ) and info_v.get("icp_rmse", np.inf) <= 1.5 * icp_track.info.get("icp_rmse", 0.0)
+                if better and cov_v is not None:
+                    chi2_v = pose_chi2(
+                        vision.T_kf_from_cur, vision.covariance * cfg.covariance_scale, T_v, cov_v
+                    )
+                    if np.isfinite(chi2_v) and chi2_v <= cfg.weak_chi2:
+                        vision.info.update(weak_chi2=chi2_v, weak_chi2_from_prediction=chi2)
+                        return None
+                    icp_track = _Track(
+                        T_v, cov_v, int(info_v.get("inliers", 0)), "fallback", info_v
+                    )
+                    chi2 = chi2_v
         icp_track.info["weak_chi2"] = chi2
         why = (
             f"vision: weak ({vision.inliers} inliers) and inconsistent with depth (chi2 {chi2:.0f})"
@@ -1004,6 +1214,7 @@ class RgbdOdometry:
             if tau > 0 and not self._last_degenerate:
                 self._mean_velocity += (1.0 - np.exp(-dt / tau)) * (xi - self._mean_velocity)
         self._last_T, self._last_t = T_world.copy(), t
+        self._placed()
 
     def _lost(self, prep: _FramePrep, T_pred: FloatArray, reason: str) -> PoseEstimate:
         cfg = self.config
@@ -1019,6 +1230,7 @@ class RgbdOdometry:
             # Give up on the old keyframe: a new map starts here, at the predicted pose.
             self._kf = self._make_keyframe(prep, T_pred)
             self._last_T, self._last_t = T_pred.copy(), t
+            self._placed()
             self._velocity = np.zeros(6)
             self._mean_velocity = np.zeros(6)
             self._lost_since = t

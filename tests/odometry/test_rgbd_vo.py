@@ -292,29 +292,74 @@ def test_3dscanner_vo_with_icp_fallback_against_arkit(shared_data):
     assert ate <= 0.04, ate
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="step 0 cannot pass against pose.txt: PnP on geometrically verified ORB matches fits "
-    "the images to 0.84 px where pose.txt's step leaves 8.3 px, 10 cm from it (depth scale, "
-    "intrinsics and camera-to-world order checked: scale 1.0 and c2w fit best). Steps 1-3 are "
-    "within 6 cm / 1.5 deg for that PnP, but the front end loses them: after step 0 (25 deg "
-    "turn, 10-18 inliers) every frame is matched against frame 0, across 0.7-1.1 m baselines",
-)
-def test_kinect_relative_poses(shared_data):
-    """Five Kinect frames with wide baselines: each step within 6 cm / 1.5 deg of pose.txt."""
+def _kinect_step_errors(shared_data, n_features: int) -> list[tuple[float, float]]:
+    """The front end on the five Kinect frames: each step's error against pose.txt (m, deg)."""
     from iloco.sources.registry import open_source
 
     source = open_source(
         shared_data("kinect-rgbd-5"), fx=518.0, fy=519.0, cx=325.5, cy=253.5, depth_scale=1000
     )
     # Frame times are nominal (1/30 s) for steps of up to 0.7 m: no speed check.
-    config = replace(RgbdVoConfig(), max_speed=None, max_angular_rate=None)
+    config = replace(
+        RgbdVoConfig(),
+        max_speed=None,
+        max_angular_rate=None,
+        orb=replace(RgbdVoConfig().orb, n_features=n_features),
+    )
     vo = RgbdOdometry(config)
-    _run(vo, source.events())
+    estimates = _run(vo, source.events())
+    assert all(e.state is not TrackingState.LOST for e in estimates)
     est, ref = vo.trajectory().poses, source.reference().poses
     assert len(est) == len(ref) == 5
+    errors = []
     for i in range(4):
         true_step = invert_pose(ref[i]) @ ref[i + 1]
         err = invert_pose(true_step) @ (invert_pose(est[i]) @ est[i + 1])
-        assert np.linalg.norm(err[:3, 3]) <= 0.06, (i, err)
-        assert np.degrees(rotation_angle(err[:3, :3])) <= 1.5, i
+        angle = float(np.degrees(rotation_angle(err[:3, :3])))
+        errors.append((float(np.linalg.norm(err[:3, 3])), angle))
+    return errors
+
+
+def test_kinect_relative_poses(shared_data):
+    """Five Kinect frames with wide baselines: each step within 6 cm / 1.5 deg of pose.txt.
+
+    The 640x480 pictures have depth on 68 % of their pixels and overlap by 30-75 %: at the
+    default 1000 features the 0.7 m steps leave 14-18 inliers (fewer than ``min_inliers``)
+    and every step fails. Measured (step 0 / worst of steps 1-3): 2500 features 2.9 cm
+    1.09 deg / 2.4 cm 0.74 deg; 3000 features 2.7 cm 1.04 deg / 2.3 cm 0.75 deg; from 3500
+    features on, unguided LSH matching finds fewer true matches and tracking fails again.
+    pose.txt is itself off on step 0 (see the xfail below): the margin there is the joint
+    solve's, while PnP alone is 4.8 cm from it."""
+    for i, (dist, angle) in enumerate(_kinect_step_errors(shared_data, 3000)):
+        assert dist <= 0.06, (i, dist, angle)
+        assert angle <= 1.5, (i, dist, angle)
+
+
+def test_kinect_steps_after_the_turn_with_fewer_features(shared_data):
+    """Steps 1-3 (0.73, 0.73, 0.23 m; 4-7 deg) within 6 cm / 1.5 deg at 2000 features.
+
+    Here vision's step 0 is weak (37 inliers) and depth ICP from the prediction, held near
+    it by the motion model, disagreed and replaced it with a pose that had not moved: every
+    later frame was then matched against frame 0 across 0.7-1.1 m and lost. ICP started
+    from vision's pose as well, and relocalisation against the previous frame, keep them."""
+    errors = _kinect_step_errors(shared_data, 2000)
+    for i in (1, 2, 3):
+        assert errors[i][0] <= 0.06, (i, errors)
+        assert errors[i][1] <= 1.5, (i, errors)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="at 2000 features step 0 (0.41 m, 25 deg turn, 32 % depth overlap) comes out "
+    "8.7 cm / 2.9 deg from pose.txt: vision's 37 inliers disagree with depth ICP (chi2 11038 "
+    "from the prediction, 340 from vision's own pose), whose fit replaces it. pose.txt does "
+    "not fit the images on this step: on the 119 essential-matrix inliers its rotation and "
+    "direction leave 5.2 px Sampson error (no depth used) where the images' own fit leaves "
+    "0.5 px; PnP, ICP and pose.txt are 6-12 cm apart. Depth is registered (its edges sit 3 px "
+    "from colour edges at every depth) and a camera offset would have to be 13 cm",
+)
+def test_kinect_turn_with_fewer_features(shared_data):
+    """Kinect step 0 (the 25 deg turn) within 6 cm / 1.5 deg of pose.txt at 2000 features."""
+    errors = _kinect_step_errors(shared_data, 2000)
+    assert errors[0][0] <= 0.06, errors
+    assert errors[0][1] <= 1.5, errors

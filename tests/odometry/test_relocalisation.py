@@ -1,0 +1,56 @@
+"""Relocalisation: a frame vision cannot track against its keyframe is tracked against the
+previous frame (or a recent keyframe) before it is declared lost, and becomes a keyframe."""
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from iloco.odometry import TrackingState
+from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig
+from iloco.types import Intrinsics, RgbdFrame
+
+K = Intrinsics(500.0, 500.0, 319.5, 179.5, 640, 360)
+
+
+def _wall_view(tx: float) -> tuple[np.ndarray, np.ndarray]:
+    """A long textured wall 2 m ahead, seen from ``tx`` metres along it (x)."""
+    rng = np.random.default_rng(3)
+    tex = rng.integers(0, 256, (360 // 8, 4000 // 8), dtype=np.uint8)
+    tex = cv2.GaussianBlur(cv2.resize(tex, (4000, 360), interpolation=cv2.INTER_CUBIC), (3, 3), 0)
+    shift = K.fx * tx / 2.0  # pixels the picture moves for tx at 2 m
+    M = np.float32([[1, 0, -(shift + 200)], [0, 1, 0]])
+    grey = cv2.warpAffine(tex, M, (K.width, K.height), flags=cv2.INTER_LINEAR)
+    return np.repeat(grey[:, :, None], 3, axis=2), np.full((180, 320), 2.0, np.float32)
+
+
+@pytest.mark.parametrize("relocalise", [False, True])
+def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(relocalise):
+    """Steps of 1.2 m along the wall (300 px): frame 1 overlaps the keyframe by half and is
+    tracked (motion-triggered keyframes are off, so it stays a plain frame); frame 2 shares
+    only 40 px with the keyframe (no pose hypothesis) but half its view with frame 1."""
+    config = replace(
+        RgbdVoConfig(),
+        max_speed=None,
+        max_angular_rate=None,
+        keyframe_translation=100.0,
+        relocalise=relocalise,
+    )
+    vo = RgbdOdometry(config, fallback=None)
+    estimates = []
+    for i, tx in enumerate([0.0, 1.2, 2.4]):
+        rgb, depth = _wall_view(tx)
+        estimates.append(vo.process(RgbdFrame(i / 30, K, rgb, depth)))
+    assert estimates[1].state is TrackingState.OK and not estimates[1].keyframe
+    last = estimates[2]
+    if not relocalise:
+        assert last.state is TrackingState.LOST
+        return
+    assert last.state is TrackingState.OK
+    assert last.info["relocalised"] == "previous frame"
+    assert last.ref_t == estimates[1].t  # the measured motion is from frame 1
+    assert last.keyframe  # later frames match this newest view
+    assert abs(last.T_world_from_cam[0, 3] - 2.4) < 0.02
+    assert np.allclose(last.T_world_from_cam[1:3, 3], 0.0, atol=0.02)
+    assert np.allclose(last.T_ref_from_cam[:3, 3], [1.2, 0.0, 0.0], atol=0.02)
