@@ -43,9 +43,15 @@ def _open(source: str, duration: float):
 MODES = ("serial", "prefetch", "prefetch+reader")
 
 
-def run_once(source: str, duration: float, mode: str, limit: float | None = None) -> dict:
+def run_once(
+    source: str,
+    duration: float,
+    mode: str,
+    limit: float | None = None,
+    frames_ahead: int | None = None,
+) -> dict:
     """One fused run over the source (its first ``limit`` s when given); times, thread CPU
-    and ATE."""
+    and ATE. ``frames_ahead``: the prefetch's queue of frames (None: its default)."""
     prefetch = mode != "serial"
     src = _open(source, duration)
     slam = Slam(metadata=src.metadata)
@@ -54,8 +60,13 @@ def run_once(source: str, duration: float, mode: str, limit: float | None = None
     wall0, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
     events = src.events()
     if prefetch:
+        ahead = {} if frames_ahead is None else {"frames_ahead": frames_ahead}
         events = prefetched(
-            events, slam.prepare, stats=stats, separate_reader=mode == "prefetch+reader"
+            events,
+            slam.prepare,
+            stats=stats,
+            separate_reader=mode == "prefetch+reader",
+            **ahead,
         )
     t0 = None
     for event in events:
@@ -75,6 +86,7 @@ def run_once(source: str, duration: float, mode: str, limit: float | None = None
     stages = slam.timings()["stages_ms"]
     out = {
         "mode": mode,
+        "frames_ahead": frames_ahead,
         "load_1min_before": load,
         "load_1min_after": os.getloadavg()[0],
         "wall_s": wall,
@@ -113,6 +125,11 @@ def main() -> None:
     parser.add_argument(
         "--modes", default=",".join(MODES), help="comma-separated: " + ", ".join(MODES)
     )
+    parser.add_argument(
+        "--frames-ahead",
+        default="",
+        help="comma-separated prefetch queue lengths to compare (default: the prefetch's)",
+    )
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
     if args.switch_interval is not None:
@@ -120,16 +137,20 @@ def main() -> None:
     modes = [m for m in args.modes.split(",") if m]
     if any(m not in MODES for m in modes):
         parser.error(f"modes: choose from {', '.join(MODES)}")
+    aheads = [int(a) for a in args.frames_ahead.split(",") if a] or [None]
+    variants = [(m, a) for m in modes for a in (aheads if m != "serial" else [None])]
     runs = []
     for rep in range(args.reps):
-        for mode in modes if rep % 2 == 0 else modes[::-1]:
-            r = run_once(args.source, args.duration, mode, args.limit)
+        for mode, ahead in variants if rep % 2 == 0 else variants[::-1]:
+            r = run_once(args.source, args.duration, mode, args.limit, ahead)
             r["rep"] = rep
             runs.append(r)
+            label = mode if ahead is None else f"{mode} ahead {ahead}"
             print(
-                f"rep {rep} {mode}: wall {r['wall_s']:.1f} s, cpu {r['cpu_s']:.1f} s"
+                f"rep {rep} {label}: wall {r['wall_s']:.1f} s, cpu {r['cpu_s']:.1f} s"
                 f" (main {r['main_thread_cpu_s']:.1f}, worker {r['worker_cpu_s']:.1f},"
-                f" reader {r['reader_cpu_s']:.1f}), load {r['load_1min_before']:.2f}",
+                f" reader {r['reader_cpu_s']:.1f}), waits worker {r['worker_waited_s']:.1f}"
+                f" tracker {r['tracker_waited_s']:.1f} s, load {r['load_1min_before']:.2f}",
                 flush=True,
             )
     same = all(
@@ -143,8 +164,9 @@ def main() -> None:
         table.add_column(col)
     for r in runs:
         ate = f"{100 * r['ate_final_m']:.2f} cm" if "ate_final_m" in r else "-"
+        ahead = "" if r["frames_ahead"] is None else f" ahead {r['frames_ahead']}"
         table.add_row(
-            f"{r['mode']} #{r['rep']} (load {r['load_1min_before']:.1f})",
+            f"{r['mode']}{ahead} #{r['rep']} (load {r['load_1min_before']:.1f})",
             f"{r['wall_s']:.1f} s",
             f"{r['real_time_factor']:.2f}x",
             f"{r['cpu_s']:.1f} s",

@@ -262,6 +262,7 @@ def main() -> None:
     args.sessions.mkdir(parents=True, exist_ok=True)
     if args.speed_only:
         path = RESULTS.with_name("vo_speed.json")
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(speed(args.sessions, args.duration), indent=2, default=float))
         print(f"wrote {path}")
         return

@@ -141,12 +141,23 @@ def grid_cap(
     gx, gy = grid
     cap = max(1, int(np.ceil(n_features / (gx * gy))))
     cell = grid_cells(uv, size, grid)
-    # Strongest first within each cell; a feature's rank in its cell decides if it stays.
-    order = np.lexsort((-response, cell))
-    sorted_cell = cell[order]
-    first = np.searchsorted(sorted_cell, sorted_cell, side="left")
-    rank = np.arange(len(order)) - first
-    return np.sort(order[rank < cap])
+    # Strongest first (ties: in index order); a feature stays while its cell has room.
+    order = np.argsort(-np.asarray(response, np.float64), kind="stable")
+    return np.sort(_cap_kernel(cell, order, gx * gy, cap))
+
+
+@jit_cached
+def _cap_kernel(cell, order, n_cells, cap):
+    count = np.zeros(n_cells, np.int64)
+    out = np.empty(order.shape[0], np.int64)
+    k = 0
+    for i in order:
+        c = cell[i]
+        if count[c] < cap:
+            count[c] += 1
+            out[k] = i
+            k += 1
+    return out[:k]
 
 
 def _empty() -> Features:

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from iloco.geometry import invert_pose, project_to_so3, se3_exp, se3_log
+from iloco.odometry.normals import jit_cached
 
 FloatArray = NDArray[np.float64]
 
@@ -141,25 +142,95 @@ def visual_normal_equations(
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """``(H, b)`` of the Huber-weighted whitened visual residuals at a pose (step
     ``-H^-1 b``), and the whitened pixel and depth error magnitudes (inf behind the camera).
-    ``weights`` (N,), when given, replace the Huber weights (e.g. 0/1 inlier masks)."""
-    r_px, r_d, front, P = visual_residuals(T_ref_from_cur, terms)
-    e_px = np.where(front, np.hypot(r_px[:, 0], r_px[:, 1]), np.inf)
-    e_d = np.abs(r_d)
-    has_d = np.isfinite(terms.depths) & front
-    if weights is None:
-        w_px = _huber_weights(e_px, huber) * front
-        w_d = _huber_weights(e_d, huber) * has_d
-    else:
-        w_px = weights * front
-        w_d = weights * has_d
-    Ps = np.where(front[:, None], P, [0.0, 0.0, 1.0])
-    Ju, Jv, Jd = visual_jacobians(Ps, terms.K)
-    s = terms.sigma_px[:, None]
-    J = np.concatenate([Ju / s, Jv / s, Jd / terms.depth_sigma[:, None]])
-    w = np.concatenate([w_px, w_px, w_d])
-    r = np.concatenate([np.where(front, r_px[:, 0], 0.0), np.where(front, r_px[:, 1], 0.0), r_d])
-    Jw = J * w[:, None]
-    return Jw.T @ J, Jw.T @ r, e_px, np.where(has_d, e_d, np.inf)
+    ``weights`` (N,), when given, replace the Huber weights (e.g. 0/1 inlier masks).
+
+    One compiled pass (the residuals of :func:`visual_residuals`, the Jacobians of
+    :func:`visual_jacobians`): a joint solve calls it at every iteration of every level, and
+    as ~25 small array operations it cost more than the depth terms beside it.
+    """
+    T_cur_from_ref = invert_pose(T_ref_from_cur)
+    use = weights is not None
+    w = np.ascontiguousarray(weights if use else np.zeros(0), dtype=np.float64)
+    return _visual_normal_kernel(
+        np.ascontiguousarray(T_cur_from_ref, dtype=np.float64),
+        terms.points,
+        terms.pixels,
+        terms.K,
+        terms.sigma_px,
+        terms.depths,
+        terms.depth_sigma,
+        float(huber),
+        w,
+        use,
+    )
+
+
+@jit_cached
+def _visual_normal_kernel(T, X, pix, K, sigma_px, depths, depth_sigma, huber, weights, use):
+    n = X.shape[0]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    H = np.zeros((6, 6))
+    b = np.zeros(6)
+    e_px = np.empty(n)
+    e_d = np.empty(n)
+    J = np.empty((3, 6))
+    r = np.empty(3)
+    wr = np.empty(3)
+    for i in range(n):
+        px = T[0, 0] * X[i, 0] + T[0, 1] * X[i, 1] + T[0, 2] * X[i, 2] + T[0, 3]
+        py = T[1, 0] * X[i, 0] + T[1, 1] * X[i, 1] + T[1, 2] * X[i, 2] + T[1, 3]
+        pz = T[2, 0] * X[i, 0] + T[2, 1] * X[i, 1] + T[2, 2] * X[i, 2] + T[2, 3]
+        front = pz > 1e-6
+        has_d = np.isfinite(depths[i])
+        s = sigma_px[i]
+        if front:
+            ru = (fx * px / pz + cx - pix[i, 0]) / s
+            rv = (fy * py / pz + cy - pix[i, 1]) / s
+            e = np.hypot(ru, rv)
+        else:
+            ru = 0.0
+            rv = 0.0
+            e = np.inf
+        rd = (pz - depths[i]) / depth_sigma[i] if has_d else 0.0
+        ed = abs(rd)
+        has_d = has_d and front
+        e_px[i] = e
+        e_d[i] = ed if has_d else np.inf
+        if use:
+            w_px = weights[i] if front else 0.0
+            w_d = weights[i] if has_d else 0.0
+        else:
+            w_px = (1.0 if e <= huber else huber / max(e, 1e-12)) if front else 0.0
+            w_d = (1.0 if ed <= huber else huber / max(ed, 1e-12)) if has_d else 0.0
+        if w_px == 0.0 and w_d == 0.0:
+            continue
+        if front:
+            x, y, z = px, py, pz
+        else:
+            x, y, z = 0.0, 0.0, 1.0
+        iz = 1.0 / z
+        # d(P)/d(omega, v) = [[P]x, -I]; u, v by the chain rule through the projection.
+        a_u, c_u = fx * iz / s, -fx * x * iz * iz / s
+        a_v, c_v = fy * iz / s, -fy * y * iz * iz / s
+        # rows of dP: 0 = (0, -z, y, -1, 0, 0), 1 = (z, 0, -x, 0, -1, 0), 2 = (-y, x, 0, 0, 0, -1)
+        J[0, 0], J[0, 1], J[0, 2] = -c_u * y, -a_u * z + c_u * x, a_u * y
+        J[0, 3], J[0, 4], J[0, 5] = -a_u, 0.0, -c_u
+        J[1, 0], J[1, 1], J[1, 2] = a_v * z - c_v * y, c_v * x, -a_v * x
+        J[1, 3], J[1, 4], J[1, 5] = 0.0, -a_v, -c_v
+        ds = depth_sigma[i]
+        J[2, 0], J[2, 1], J[2, 2] = -y / ds, x / ds, 0.0
+        J[2, 3], J[2, 4], J[2, 5] = 0.0, 0.0, -1.0 / ds
+        r[0], r[1], r[2] = ru, rv, rd
+        wr[0], wr[1], wr[2] = w_px, w_px, w_d
+        for k in range(3):
+            if wr[k] == 0.0:
+                continue
+            for p in range(6):
+                jp = wr[k] * J[k, p]
+                b[p] += jp * r[k]
+                for q in range(6):
+                    H[p, q] += jp * J[k, q]
+    return H, b, e_px, e_d
 
 
 def _huber_weights(e: FloatArray, k: float) -> FloatArray:
@@ -237,15 +308,24 @@ def joint_refine(
 
 def _solve(H: FloatArray, b: FloatArray, scale_m: float) -> FloatArray:
     """``-H^-1 b`` in unit-free coordinates; a direction nothing constrains gets no step."""
-    S = np.diag([1.0 / scale_m] * 3 + [1.0] * 3)
-    Hs = S @ H @ S
+    # S H S with S = diag(s), as products with the diagonal: the numbers S @ H @ S gives
+    # (each element is one product, the rest adds zeros) in fewer small array operations.
+    s = _unit_scale(scale_m)
+    Hs = s[:, None] * H * s
     lam, V = np.linalg.eigh(0.5 * (Hs + Hs.T))
     good = lam > max(float(lam.max()), 1e-300) * 1e-10
     if not good.any():
         return np.zeros(6)
-    Vg = V[:, good]
-    step = -S @ (Vg @ ((Vg.T @ (S @ b)) / lam[good]))
-    return step if np.all(np.isfinite(step)) else np.zeros(6)
+    Vg = V[:, good]  # a copy even when all are good: its layout decides BLAS's summation order
+    step = -s * (Vg @ ((Vg.T @ (s * b)) / lam[good]))
+    return step if np.isfinite(step).all() else np.zeros(6)
+
+
+def _unit_scale(scale_m: float) -> FloatArray:
+    """The diagonal of the scaling that makes (omega, v) unit-free: rotation times metres."""
+    s = np.ones(6)
+    s[:3] = 1.0 / scale_m
+    return s
 
 
 def _capped_covariance(H: FloatArray, scale_m: float, max_sigma: float) -> tuple[FloatArray, float]:

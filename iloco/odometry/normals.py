@@ -94,7 +94,10 @@ def _downsample(depth, weight, rel_tol, abs_tol, out_d, out_w):
 @jit_cached
 def _smooth(depth, weight, radius, rel_tol, abs_tol, out):
     """Edge-preserving mean: neighbours within a gaussian window and within a depth
-    tolerance of the centre pixel (a cheap bilateral filter that never blends surfaces)."""
+    tolerance of the centre pixel (a cheap bilateral filter that never blends surfaces).
+
+    Row at a time: for each window offset the whole row's sums take one term (a loop the
+    compiler vectorises), in the same order per pixel as a loop over the window would."""
     h, w = depth.shape
     inv2s2 = 1.0 / (2.0 * (0.5 * radius + 0.5) ** 2)
     side = 2 * radius + 1
@@ -102,107 +105,172 @@ def _smooth(depth, weight, radius, rel_tol, abs_tol, out):
     for dv in range(-radius, radius + 1):
         for du in range(-radius, radius + 1):
             g[dv + radius, du + radius] = np.exp(-(du * du + dv * dv) * inv2s2)
+    sz = np.empty(w)
+    sw = np.empty(w)
+    tol = np.empty(w)
     for v in range(h):
+        zc = depth[v]
         for u in range(w):
-            z = depth[v, u]
-            if not (weight[v, u] > 0.0):
-                out[v, u] = z
+            tol[u] = abs_tol + rel_tol * zc[u]
+            sz[u] = 0.0
+            sw[u] = 0.0
+        for dv in range(-radius, radius + 1):
+            vv = v + dv
+            if vv < 0 or vv >= h:
                 continue
-            tol = abs_tol + rel_tol * z
-            sz = 0.0
-            sw = 0.0
-            for dv in range(-radius, radius + 1):
-                vv = v + dv
-                if vv < 0 or vv >= h:
-                    continue
-                for du in range(-radius, radius + 1):
-                    uu = u + du
-                    if uu < 0 or uu >= w:
-                        continue
-                    zn = depth[vv, uu]
-                    if weight[vv, uu] > 0.0 and abs(zn - z) <= tol:
-                        gk = g[dv + radius, du + radius]
-                        sz += gk * zn
-                        sw += gk
-            out[v, u] = sz / sw
+            for du in range(-radius, radius + 1):
+                # Pixels u in [u0, u1) have their neighbour u + du inside the row.
+                u0 = max(0, -du)
+                u1 = min(w, w - du)
+                _smooth_term(
+                    sz[u0:u1], sw[u0:u1], zc[u0:u1], tol[u0:u1],
+                    depth[vv, u0 + du : u1 + du], weight[vv, u0 + du : u1 + du],
+                    g[dv + radius, du + radius],
+                )  # fmt: skip
+        wc = weight[v]
+        o = out[v]
+        for u in range(w):
+            o[u] = sz[u] / sw[u] if wc[u] > 0.0 else zc[u]
+
+
+@jit_cached
+def _smooth_term(sz, sw, zc, tol, zn, wn, gk):
+    """One window offset's term of :func:`_smooth` along a row (slices from index 0, so
+    that the compiler knows no index wraps around)."""
+    for u in range(sz.shape[0]):
+        z = zn[u]
+        m = (wn[u] > 0.0) & (abs(z - zc[u]) <= tol[u])
+        sz[u] += gk * z if m else 0.0
+        sw[u] += gk if m else 0.0
 
 
 @jit_cached
 def _vertex_normal(depth, weight, fx, fy, cx, cy, max_jump_rel, radius, V, N, W):
     """Points, and normals as the cross product of the two tangents averaged over a
-    (2r+1)^2 window (a plane fit's worth of noise reduction at the cost of a few reads)."""
+    (2r+1)^2 window (a plane fit's worth of noise reduction at the cost of a few reads).
+
+    Row at a time, as :func:`_smooth`: each of the window's 2(2r+1) tangent pairs is added
+    to a whole row's sums by short loops the compiler vectorises (per pixel, in the order
+    of a loop over the window: the same numbers as a pixel-by-pixel loop, 2x faster)."""
     h, w = depth.shape
+    # The points' x and y also as planes of their own (contiguous rows for the tangents),
+    # and the depth as +inf where the weight is 0 (never within a tolerance of a depth).
+    X = np.empty((h, w), np.float32)
+    Y = np.empty((h, w), np.float32)
+    Z = np.empty((h, w), np.float32)
     for v in range(h):
         for u in range(w):
             z = depth[v, u]
-            V[v, u, 0] = (u - cx) / fx * z
-            V[v, u, 1] = (v - cy) / fy * z
+            x = np.float32((u - cx) / fx * z)
+            y = np.float32((v - cy) / fy * z)
+            X[v, u] = x
+            Y[v, u] = y
+            Z[v, u] = z if weight[v, u] > 0.0 else np.inf
+            V[v, u, 0] = x
+            V[v, u, 1] = y
             V[v, u, 2] = z
             W[v, u] = 0.0
             N[v, u, 0] = 0.0
             N[v, u, 1] = 0.0
             N[v, u, 2] = 0.0
     r = radius
+    m = w - 2 * r  # pixels u in [r, w - r): index i = u - r in the row buffers
+    if m <= 0:
+        return
+    ok = np.empty(m, np.bool_)
+    far = np.empty(m)
+    mask = np.empty(m, np.bool_)
+    ax, ay, az = np.empty(m), np.empty(m), np.empty(m)
+    bx, by, bz = np.empty(m), np.empty(m), np.empty(m)
+    na = np.empty(m, np.int64)
+    nb = np.empty(m, np.int64)
     for v in range(r, h - r):
-        for u in range(r, w - r):
-            z = depth[v, u]
-            if not (weight[v, u] > 0.0):
+        zc = depth[v, r : w - r]
+        # No normal across a depth edge: the four neighbours must continue the surface.
+        if not _continues(
+            ok, far, zc, weight[v, r : w - r], max_jump_rel, r,
+            depth[v, r - 1 : w - r - 1], weight[v, r - 1 : w - r - 1],
+            depth[v, r + 1 : w - r + 1], weight[v, r + 1 : w - r + 1],
+            depth[v - 1, r : w - r], weight[v - 1, r : w - r],
+            depth[v + 1, r : w - r], weight[v + 1, r : w - r],
+        ):  # fmt: skip
+            continue
+        for a in (ax, ay, az, bx, by, bz):
+            a[:] = 0.0
+        na[:] = 0
+        nb[:] = 0
+        for k in range(-r, r + 1):
+            # Tangent along u from row v + k (pixels u - r and u + r) ...
+            vk = v + k
+            _tangent_term(
+                ax, ay, az, na, mask, zc, far, Z[vk, :m], Z[vk, 2 * r :],
+                X[vk, :m], X[vk, 2 * r :], Y[vk, :m], Y[vk, 2 * r :],
+            )  # fmt: skip
+            # ... and along v from column u + k (rows v - r and v + r).
+            c0, c1 = r + k, w - r + k
+            _tangent_term(
+                bx, by, bz, nb, mask, zc, far, Z[v - r, c0:c1], Z[v + r, c0:c1],
+                X[v - r, c0:c1], X[v + r, c0:c1], Y[v - r, c0:c1], Y[v + r, c0:c1],
+            )  # fmt: skip
+        for i in range(m):
+            if not ok[i] or na[i] <= r or nb[i] <= r:
                 continue
-            # No normal across a depth edge: the four neighbours must continue the surface.
-            ok = True
-            jump = max_jump_rel * z
-            for dv, du in ((0, -1), (0, 1), (-1, 0), (1, 0)):
-                zn = depth[v + dv, u + du]
-                if not (weight[v + dv, u + du] > 0.0) or abs(zn - z) > jump:
-                    ok = False
-            if not ok:
-                continue
-            far = jump * r
-            ax = ay = az = 0.0
-            bx = by = bz = 0.0
-            na = 0
-            nb = 0
-            for k in range(-r, r + 1):
-                # Tangent along u from row v + k, along v from column u + k.
-                z0 = depth[v + k, u - r]
-                z1 = depth[v + k, u + r]
-                if (
-                    weight[v + k, u - r] > 0.0
-                    and weight[v + k, u + r] > 0.0
-                    and abs(z0 - z) <= far
-                    and abs(z1 - z) <= far
-                ):
-                    ax += V[v + k, u + r, 0] - V[v + k, u - r, 0]
-                    ay += V[v + k, u + r, 1] - V[v + k, u - r, 1]
-                    az += V[v + k, u + r, 2] - V[v + k, u - r, 2]
-                    na += 1
-                z0 = depth[v - r, u + k]
-                z1 = depth[v + r, u + k]
-                if (
-                    weight[v - r, u + k] > 0.0
-                    and weight[v + r, u + k] > 0.0
-                    and abs(z0 - z) <= far
-                    and abs(z1 - z) <= far
-                ):
-                    bx += V[v + r, u + k, 0] - V[v - r, u + k, 0]
-                    by += V[v + r, u + k, 1] - V[v - r, u + k, 1]
-                    bz += V[v + r, u + k, 2] - V[v - r, u + k, 2]
-                    nb += 1
-            if na <= r or nb <= r:
-                continue
-            nx = ay * bz - az * by
-            ny = az * bx - ax * bz
-            nz = ax * by - ay * bx
+            u = i + r
+            nx = ay[i] * bz[i] - az[i] * by[i]
+            ny = az[i] * bx[i] - ax[i] * bz[i]
+            nz = ax[i] * by[i] - ay[i] * bx[i]
             norm = np.sqrt(nx * nx + ny * ny + nz * nz)
             if norm <= 0.0:
                 continue
             # Toward the camera: n . p < 0.
-            if nx * V[v, u, 0] + ny * V[v, u, 1] + nz * z > 0.0:
+            if nx * V[v, u, 0] + ny * V[v, u, 1] + nz * zc[i] > 0.0:
                 norm = -norm
             N[v, u, 0] = nx / norm
             N[v, u, 1] = ny / norm
             N[v, u, 2] = nz / norm
             W[v, u] = weight[v, u]
+
+
+@jit_cached
+def _continues(ok, far, zc, wc, max_jump_rel, r, z_l, w_l, z_r, w_r, z_u, w_u, z_d, w_d):
+    """Which pixels of a row (``zc``, ``wc``) have all four neighbours (left, right, up,
+    down) on their surface; their tangents' depth bound ``far``. Whether any has."""
+    any_ok = False
+    for i in range(ok.shape[0]):
+        z = zc[i]
+        jump = max_jump_rel * z
+        o = (
+            (wc[i] > 0.0)
+            & (w_l[i] > 0.0) & (abs(z_l[i] - z) <= jump)
+            & (w_r[i] > 0.0) & (abs(z_r[i] - z) <= jump)
+            & (w_u[i] > 0.0) & (abs(z_u[i] - z) <= jump)
+            & (w_d[i] > 0.0) & (abs(z_d[i] - z) <= jump)
+        )  # fmt: skip
+        ok[i] = o
+        any_ok |= o
+        far[i] = jump * r
+    return any_ok
+
+
+@jit_cached
+def _tangent_term(sx, sy, sz, n, mask, zc, far, z0, z1, x0, x1, y0, y1):
+    """Add one tangent pair (point 1 - point 0) to a row's sums where both points are
+    valid (depth not +inf) and near the centre's depth. One short loop per array: with
+    all of them in one loop the compiler's overlap checks keep it scalar."""
+    for i in range(mask.shape[0]):
+        z = zc[i]
+        mask[i] = (abs(z0[i] - z) <= far[i]) & (abs(z1[i] - z) <= far[i])
+    _add_masked_difference(sx, mask, x0, x1)
+    _add_masked_difference(sy, mask, y0, y1)
+    _add_masked_difference(sz, mask, z0, z1)
+    for i in range(mask.shape[0]):
+        n[i] += mask[i]
+
+
+@jit_cached
+def _add_masked_difference(acc, mask, a0, a1):
+    for i in range(acc.shape[0]):
+        acc[i] += (a1[i] - a0[i]) if mask[i] else 0.0
 
 
 @jit_cached
