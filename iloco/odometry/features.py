@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -105,16 +106,18 @@ class OrbExtractor:
         if not keypoints:
             return _empty()
         uv = cv2.KeyPoint_convert(keypoints).astype(np.float64).reshape(-1, 2)
-        response = np.array([k.response for k in keypoints], dtype=np.float32)
+        n = len(keypoints)
+        response = np.fromiter((k.response for k in keypoints), np.float32, n)
         keep = grid_cap(uv, response, (w, h), c.grid, c.n_features)
-        kept, desc = self._orb.compute(gray, [keypoints[i] for i in keep])
+        kept, desc = self._orb.compute(gray, [keypoints[i] for i in keep.tolist()])
         if desc is None or not kept:
             return _empty()
+        m = len(kept)
         return Features(
             cv2.KeyPoint_convert(kept).astype(np.float64).reshape(-1, 2),
             desc,
-            np.array([k.octave for k in kept], dtype=np.int32),
-            np.array([k.response for k in kept], dtype=np.float32),
+            np.fromiter((k.octave for k in kept), np.int32, m),
+            np.fromiter((k.response for k in kept), np.float32, m),
         )
 
 
@@ -142,11 +145,22 @@ def grid_cap(
     cap = max(1, int(np.ceil(n_features / (gx * gy))))
     cell = grid_cells(uv, size, grid)
     # Strongest first (ties: in index order); a feature stays while its cell has room.
-    order = np.argsort(-np.asarray(response, np.float64), kind="stable")
+    # (Negated in its own precision: the same order as in float64, without the copy.)
+    order = np.argsort(-np.asarray(response), kind="stable")
     return np.sort(_cap_kernel(cell, order, gx * gy, cap))
 
 
-@jit_cached
+def _jit_with_gil(fn):
+    """``numba.njit`` keeping the GIL, for kernels that run for microseconds: on a worker
+    thread beside a busy tracker, each release costs a wait of up to a switch interval to
+    take the GIL back, far longer than the kernel itself."""
+    try:
+        return numba.njit(cache=True)(fn)
+    except RuntimeError:  # no writable cache location (read-only install)
+        return numba.njit(fn)
+
+
+@_jit_with_gil
 def _cap_kernel(cell, order, n_cells, cap):
     count = np.zeros(n_cells, np.int64)
     out = np.empty(order.shape[0], np.int64)

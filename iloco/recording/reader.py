@@ -341,11 +341,22 @@ class _VideoDecoder:
 
     def __init__(self) -> None:
         import av
+        from av.video.reformatter import VideoReformatter
 
         self._av = av
         self._ctx = av.CodecContext.create("h264", "r")
         self._ctx.thread_type = "NONE"  # frame threading would hold pictures back
+        # One converter, on one thread: the conversion's slice threads cost more in waking
+        # each other (and the worker's GIL) than a 640x360 picture takes on one thread; the
+        # pixels are the same either way.
+        self._rgb = VideoReformatter()
         self.errors = 0
+
+    def _to_rgb(self, frame: object) -> np.ndarray:
+        try:
+            return self._rgb.reformat(frame, format="rgb24", threads=1).to_ndarray()
+        except TypeError:  # a PyAV without the ``threads`` argument
+            return self._rgb.reformat(frame, format="rgb24").to_ndarray()
 
     def decode(self, data: bytes, key: int) -> list[tuple[int, np.ndarray]]:
         packet = self._av.Packet(data)
@@ -355,11 +366,11 @@ class _VideoDecoder:
         except self._av.error.FFmpegError:
             self.errors += 1
             return []
-        return [(f.pts, f.to_ndarray(format="rgb24")) for f in frames]
+        return [(f.pts, self._to_rgb(f)) for f in frames]
 
     def flush(self) -> list[tuple[int, np.ndarray]]:
         try:
-            return [(f.pts, f.to_ndarray(format="rgb24")) for f in self._ctx.decode(None)]
+            return [(f.pts, self._to_rgb(f)) for f in self._ctx.decode(None)]
         except self._av.error.FFmpegError:
             self.errors += 1
             return []

@@ -30,3 +30,28 @@ def test_grid_cap_equals_its_definition(seed):
     np.testing.assert_array_equal(keep, _reference(uv, response, (640, 360), (8, 6), 1000))
     counts = np.bincount(grid_cells(uv[keep], (640, 360), (8, 6)), minlength=48)
     assert counts.max(initial=0) <= 21
+
+
+def test_grid_cap_same_in_float32_and_float64() -> None:
+    """The responses sorted in their own precision keep the order (ties included)."""
+    from iloco.odometry.features import grid_cap
+
+    rng = np.random.default_rng(11)
+    uv = rng.uniform(0, 640, (5000, 2)) * [1.0, 360 / 640]
+    response = rng.choice(rng.uniform(0, 1e-3, 300).astype(np.float32), 5000)  # many ties
+    a = grid_cap(uv, response, (640, 360), (8, 6), 1000)
+    b = grid_cap(uv, response.astype(np.float64), (640, 360), (8, 6), 1000)
+    assert np.array_equal(a, b)
+    # Each cell keeps at most its share, and a kept point is never weaker than a dropped
+    # one of its cell.
+    cap = int(np.ceil(1000 / 48))
+    from iloco.odometry.features import grid_cells
+
+    cell = grid_cells(uv, (640, 360), (8, 6))
+    kept = np.zeros(5000, bool)
+    kept[a] = True
+    for c in np.unique(cell):
+        m = cell == c
+        assert kept[m].sum() == min(cap, m.sum())
+        if (~kept[m]).any():
+            assert response[m & kept].min() >= response[m & ~kept].max()
