@@ -24,7 +24,9 @@ ICP holds to the constant-velocity prediction as a soft prior (a plain wall leav
 it cannot see), keeps its keyframe until the camera has moved on, and after a degenerate
 alignment the prediction's velocity fades in the directions ICP could not see (toward the
 mean velocity of the frames that measured them: a walk goes on): those were predicted, not
-measured. Weak frames make a new keyframe only once they also see much less of it.
+measured; the step from a degenerate pose is not velocity in the directions it left free
+(it is the correction of the prediction). Weak frames make a new keyframe only once they
+also see much less of it.
 
 A frame that vision cannot track against its keyframe is tried against the previous frame
 and the last few keyframes (relocalisation) before the fallback or a loss; when one of them
@@ -179,10 +181,29 @@ class RgbdVoConfig:
     #: Textureless 60 s VO ATE (first 30 s / 60 s; with ``keyframe_weak_overlap`` 0.8):
     #: rest 7.4 / 11.4 cm, 2 s 4.1 / 11.9, 4 s 4.2 / 10.3, 8 s 10.5 (0.9: 4 s 3.6 / 9.3;
     #: room loop 1.24 -> 1.21 cm, fast turns 1.37 -> 1.38 cm; without it: rest
-    #: 8.2 / 13.0, 1 s 5.7 / 13.6, 2 s 5.0 / 11.7, 4 s 11.0). What is left is mostly
-    #: heading: 1-3 degrees lost on each plain-wall stretch (the turn about the wall's
-    #: normal is predicted too), which over 60 s outweighs the position error.
+    #: 8.2 / 13.0, 1 s 5.7 / 13.6, 2 s 5.0 / 11.7, 4 s 11.0). What is left is the turn
+    #: about the plain wall's normal (the roll of a camera facing it; the simulated walk
+    #: wobbles +-1.5 deg), predicted, not measured: 0.3-2 deg per plain-wall stretch, a
+    #: tilt in the world, which over 60 s outweighs the position error.
     degenerate_velocity_mean_tau: float = 4.0
+    #: The velocity of a step from a degenerate pose, in the directions that alignment left
+    #: free, is the mean velocity above (the fade's target), not the step: the step is
+    #: mostly the correction of what was predicted (one frame taking back 1 deg of roll
+    #: is 30 deg/s, which the next degenerate frames carried on), and between two
+    #: degenerate frames it is the prediction itself. So on a plain wall the free
+    #: directions move with the mean velocity from the second degenerate frame on.
+    #: Simulated (true stamps; VO ATE / drift per metre), off -> on: textureless 60 s
+    #: 14.8 -> 8.9 cm, 2.59 -> 2.49 %; textureless seed 1, 30 s: 7.1 -> 6.5 cm,
+    #: 1.77 -> 2.00 %; room loop 60 s 1.50 cm, 0.53 % and fast turns 60 s 1.38 cm (no
+    #: degenerate frames: unchanged); 3D Scanner App 2.19 -> 2.18 cm. Applied only when
+    #: the new pose is not degenerate itself: 11.2 cm on the textureless 60 s.
+    correction_not_velocity: bool = True
+    #: ... and the first degenerate pose after measured ones is moved, in its free
+    #: directions, to where the mean velocity puts it (ICP kept the prediction there,
+    #: which carried the last frame's velocity, noisy, on). With the rule above, off -> on:
+    #: textureless 60 s 8.9 -> 8.1 cm, 2.49 -> 2.41 %; seed 1, 30 s 6.5 -> 5.7 cm,
+    #: 2.00 -> 1.97 %.
+    degenerate_mean_at_once: bool = True
     #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
     #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
     fallback_speed_sigma: float = 0.3
@@ -797,6 +818,16 @@ class RgbdOdometry:
             checked_fallback = track is not None
             if track is None:
                 reasons.append(why)
+        if (
+            cfg.degenerate_mean_at_once
+            and track is not None
+            and track.method == "fallback"
+            and track.info.get("degenerate")
+            and not self._last_degenerate
+            and hint is None
+            and trusted
+        ):
+            track.T_kf_from_cur = self._free_at_mean_velocity(track, kf, dt)
         if checked_fallback and track is not None:
             implausible = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, t)
             if implausible:
@@ -821,11 +852,13 @@ class RgbdOdometry:
         if state is TrackingState.RECOVERED:
             info["lost_for_s"] = t - self._lost_since
         self._lost_since = None
+        # The directions the last pose was predicted in, not measured (None: it measured all).
+        was_free = self._free_projector if self._last_degenerate else None
         self._last_degenerate = bool(track.info.get("degenerate", False))
         free = _free_directions(track.covariance) if self._last_degenerate else None
         self._free_projector = free
         T_world = kf.T_world_from_kf @ track.T_kf_from_cur
-        self._update_motion(T_world, t)
+        self._update_motion(T_world, t, was_free)
         covariance = None if track.covariance is None else track.covariance * cfg.covariance_scale
         estimate = PoseEstimate(
             t,
@@ -1136,6 +1169,23 @@ class RgbdOdometry:
             vision.visual,
         )
 
+    def _free_at_mean_velocity(self, track: _Track, kf: _Keyframe, dt: float) -> FloatArray:
+        """``track``'s pose (the first degenerate one after measured frames) moved, in the
+        directions its alignment left free, to where the mean velocity would have put it:
+        ICP kept the prediction there, which carried the last frame's velocity on, and one
+        frame's velocity is noisy (a joint frame 0.5 deg off in roll is 15 deg/s)."""
+        cfg = self.config
+        P = _free_directions(track.covariance)
+        if P is None or self._last_T is None:
+            return track.T_kf_from_cur
+        mean = cfg.degenerate_velocity_mean_tau > 0
+        target = self._mean_velocity if mean else np.zeros(6)
+        velocity = _fade_toward(self._velocity, target, P, 1.0)
+        T_mean = invert_pose(kf.T_world_from_kf) @ _predict(self._last_T, velocity, dt)
+        delta = se3_log(invert_pose(track.T_kf_from_cur) @ T_mean)
+        D = np.diag([_ROTATION_SCALE_M] * 3 + [1.0] * 3)
+        return track.T_kf_from_cur @ se3_exp(np.linalg.solve(D, P @ (D @ delta)))
+
     def _fallback_prior(self, t: float) -> FloatArray | None:
         """Information (6x6) of the constant-velocity prediction of the pose at ``t``: the
         velocity may change by ``fallback_speed_sigma``/``fallback_rate_sigma`` per frame."""
@@ -1204,13 +1254,25 @@ class RgbdOdometry:
             return f"implausible motion ({angle / dt:.1f} rad/s)"
         return ""
 
-    def _update_motion(self, T_world: FloatArray, t: float) -> None:
+    def _update_motion(
+        self, T_world: FloatArray, t: float, was_free: FloatArray | None = None
+    ) -> None:
+        """The velocity of the step to ``T_world``; ``was_free``: the projector onto the
+        directions the last pose was only predicted in (:func:`_free_directions`)."""
         assert self._last_T is not None and self._last_t is not None
+        cfg = self.config
         dt = t - self._last_t
         if dt > 1e-6:
-            xi = se3_log(invert_pose(self._last_T) @ T_world) / dt
+            mean = cfg.degenerate_velocity_mean_tau > 0
+            xi = _step_velocity(
+                self._last_T,
+                T_world,
+                dt,
+                was_free if cfg.correction_not_velocity else None,
+                self._mean_velocity if mean else np.zeros(6),
+            )
             self._velocity = xi
-            tau = self.config.degenerate_velocity_mean_tau
+            tau = cfg.degenerate_velocity_mean_tau
             if tau > 0 and not self._last_degenerate:
                 self._mean_velocity += (1.0 - np.exp(-dt / tau)) * (xi - self._mean_velocity)
         self._last_T, self._last_t = T_world.copy(), t
@@ -1292,6 +1354,24 @@ def _free_directions(covariance: FloatArray | None, sigma: float = 0.1) -> Float
     lam, U = np.linalg.eigh(D @ np.asarray(covariance) @ D)
     free = U[:, lam > sigma**2]
     return free @ free.T
+
+
+def _step_velocity(
+    T_last: FloatArray,
+    T_new: FloatArray,
+    dt: float,
+    was_free: FloatArray | None,
+    target: FloatArray,
+) -> FloatArray:
+    """Body-frame velocity (6,) of the step from ``T_last`` to ``T_new`` over ``dt``; in the
+    directions of ``was_free`` (:func:`_free_directions`: those ``T_last`` was predicted in,
+    not measured) it is ``target`` instead. A measured pose after a predicted one corrects
+    the prediction: a degree of roll it missed, over one frame, is 30 deg/s, which the next
+    degenerate frames would carry on."""
+    xi = se3_log(invert_pose(T_last) @ T_new) / dt
+    if was_free is None:
+        return xi
+    return _fade_toward(xi, target, was_free, 1.0)
 
 
 def _fade_toward(
