@@ -35,14 +35,20 @@ times keep their order): the smoother always uses the current estimate. At the e
 frame of the final trajectory is stamped with the final estimate.
 
 **Fusion.** Smoother keyframes are the front end's keyframes plus the first frame
-``smoother.keyframe_interval_s`` after the last keyframe (``vo_keyframe_interval_s`` behind the
-RGB-D VO, whose covariance keeps its own small floors: :class:`iloco.config.SmootherConfig`).
+``smoother.keyframe_interval_s`` after the last keyframe (``vo_keyframe_interval_s``, 1 s,
+behind the RGB-D VO, whose covariance keeps its own small floors:
+:class:`iloco.config.SmootherConfig` says why).
 A keyframe gets the front end's own measurement ``T_ref_from_cam`` (with its covariance,
 floored) when its reference is a smoother keyframe still in the window, else the composition
 of the front end's poses since the previous keyframe. The smoother's relative estimates
 between consecutive keyframes become the global :class:`~iloco.backend.pose_graph.PoseGraph`'s
-odometry (``pose_graph.delay_keyframes`` late, when they are well smoothed);
+odometry (``pose_graph.delay_s`` late, when they are well smoothed);
 :meth:`Slam.add_loop` is where loop closures come in.
+
+**Gyro hint.** A front end whose ``process`` takes a ``rotation_hint`` (the RGB-D VO) gets
+the gyro's rotation since the previous frame (``gyro_hint``): both frames' capture times on
+the IMU clock with the offset in use (the estimator's latest during the warm-up), less the
+gyro bias (the smoother's when fusing, a still start's mean before), in camera axes.
 
 **Estimates.** Every frame gives one (``info["phase"]``: "warmup", then "fused"); once fusing,
 every IMU sample gives one too (``"imu"``): the latest fused frame carried forward by the
@@ -58,6 +64,7 @@ with its keyframe by the pose graph's correction and stamped with the final offs
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -79,6 +86,8 @@ FloatArray = NDArray[np.float64]
 TRACKED = (TrackingState.OK, TrackingState.RECOVERED, TrackingState.INITIALISING)
 #: IMU-rate estimates' durations kept for the timing statistics (the latest ones).
 IMU_TIMES_KEPT = 20000
+#: Gyro samples kept for the front end's rotation hint (s): a longer gap gets no hint.
+GYRO_KEPT_S = 2.0
 
 
 def imu_params_for(name: str, metadata: dict) -> ImuParams:
@@ -247,6 +256,11 @@ class Slam:
         self._T_world_from_fe = np.eye(4)
         self._finished = False
         self._last_offset_try = -np.inf
+        # The gyro since the previous frame, for the front end's rotation hint.
+        self._hint_ok: bool | None = None if self.config.gyro_hint else False
+        self._gyro: deque[ImuSample] = deque()
+        self._hint_prev_t: float | None = None
+        self._hint_bias: FloatArray | None = None
         self.stats = _Stats()
         dejitter = self.config.time_offset.dejitter
         if dejitter == "auto":
@@ -270,7 +284,8 @@ class Slam:
         clock = {"t": event.t}
         start = time.perf_counter()
         front = self._front_end(event)
-        est = front.process(event)
+        hint = self._rotation_hint(event.t) if self._takes_hint(front) else None
+        est = front.process(event) if hint is None else front.process(event, rotation_hint=hint)
         clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
         out = None
         capture = event.t if self.frame_clock is None else self.frame_clock.capture(event.t)
@@ -445,6 +460,10 @@ class Slam:
         self._last_imu_t = event.t
         if self._offset_tracker is not None:
             self._offset_tracker.add_imu(event.t, event.gyro)
+        if self._hint_ok is not False:
+            self._gyro.append(event)
+            while self._gyro[0].t < event.t - GYRO_KEPT_S:
+                self._gyro.popleft()
         if not self.fusing:
             self._imu_log.append(event)
             return None
@@ -476,6 +495,59 @@ class Slam:
             sm.open_sample,
             self._imu_queue,
         )
+
+    # --- internals: the front end's gyro hint -------------------------------------------
+    def _takes_hint(self, front: Odometry) -> bool:
+        """Whether the front end's ``process`` takes a ``rotation_hint`` (and hints are on)."""
+        if self._hint_ok is None:
+            params = inspect.signature(front.process).parameters
+            self._hint_ok = "rotation_hint" in params
+            if not self._hint_ok:
+                self._gyro.clear()
+        return self._hint_ok
+
+    def _hint_offset(self) -> float:
+        """The time offset frames are moved by now: fusion's, else the estimator's latest
+        usable estimate, else the fixed one."""
+        if self.offset_s is not None:
+            return self.offset_s
+        est = self.time_offset
+        if est is not None and est.ok:
+            return est.offset_s
+        return self.config.time_offset.fixed_s
+
+    def _gyro_bias_for_hint(self) -> FloatArray:
+        """The smoother's gyro bias when fusing; before, a still start's mean (zero for a
+        rate the device already corrects, and while the start is not known to be still)."""
+        if self.fusing:
+            return self.smoother.state().bias_gyro
+        if self._hint_bias is None and not self.gravity_removed and self._imu_log:
+            span = self._imu_log[-1].t - self._imu_log[0].t
+            if span >= self.config.init.gravity_window_s:
+                still = self._still_window()
+                self._hint_bias = np.zeros(3) if still is None else still[0]
+        return np.zeros(3) if self._hint_bias is None else self._hint_bias
+
+    def _rotation_hint(self, stamp: float) -> FloatArray | None:
+        """``R_prev_from_cur`` of the camera from the gyro between the previous frame and
+        this one (their capture times on the IMU clock), bias-corrected; None for the first
+        frame or without gyro samples."""
+        from iloco.odometry.rgbd import gyro_rotation
+
+        capture = stamp if self.frame_clock is None else self.frame_clock.capture(stamp)
+        t = capture - self._hint_offset()
+        t_prev, self._hint_prev_t = self._hint_prev_t, t
+        if t_prev is None or t <= t_prev:
+            return None
+        while len(self._gyro) > 1 and self._gyro[1].t <= t_prev:
+            self._gyro.popleft()
+        used = [s for s in self._gyro if s.t < t]
+        if not used or used[0].t > t_prev:  # no sample holds from the previous frame on
+            return None
+        times = np.array([s.t for s in used])
+        rates = np.array([s.gyro for s in used])
+        bias = self._gyro_bias_for_hint()
+        return gyro_rotation(times, rates, t_prev, t, bias, self._T_cam_from_dev[:3, :3])
 
     # --- internals: warm-up ------------------------------------------------------------
     def _front_end(self, frame: RgbdFrame) -> Odometry:
@@ -801,10 +873,12 @@ class Slam:
         assert sm is not None
         cfg = self.config.pose_graph
         newest = self._keyframes[-1].index
-        upto = newest if final else newest - cfg.delay_keyframes
+        old_enough = self._keyframes[-1].t - cfg.delay_s
         window = set(sm.window())
         added = False
-        while self._odometry_done < upto:
+        while self._odometry_done < newest and (
+            final or self._keyframes[self._odometry_done + 1].t <= old_enough
+        ):
             i, j = self._odometry_done, self._odometry_done + 1
             A_i = self._smoothed_pose(i, window)
             A_j = self._smoothed_pose(j, window)

@@ -144,7 +144,9 @@ def _drift_from_first_pose(reference: Trajectory, estimate: Trajectory) -> np.nd
 def test_euroc_static_start_drifts_under_5_mm(shared_data):
     """The 95 EuRoC images (4.7 s, the MAV standing with its rotors on: the platform moves
     2.3 mm): stereo-depth VO and the real IMU, fused from 1 s on (the offset is known, the
-    stamps are capture times). Measured: online 2.2 mm, final 2.6 mm at most. The camera's
+    stamps are capture times). Measured: online and final 2.65 mm at most (with 1 s
+    smoother keyframes it was 17.5 mm online while a new keyframe started from the IMU's
+    guess, see tests/backend/test_keyframe_initial_guess.py). The camera's
     extrinsics are not a symmetric rotation here, unlike the iPhone's, so this also checks
     that the start attitude uses T_cam_from_dev (with T_dev_from_cam it fell 150 m)."""
     from iloco.sources.euroc import EurocSource

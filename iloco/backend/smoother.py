@@ -39,6 +39,9 @@ HUBER_K = float(np.sqrt(12.592))
 #: Cauchy scale: a typical 6-dof residual (norm sqrt(6) sigma) keeps 73 % of its weight, a
 #: 60-sigma outlier 0.4 % (its pull, k^2 / r, is a quarter sigma).
 CAUCHY_K = 4.0
+#: A new keyframe starts from its measured pose when the measured rotation is within this
+#: squared Mahalanobis distance (3 dof) of the gyro's: chi^2(3) at 1 - 1e-5.
+ROTATION_GATE = 25.9
 #: Keyframe times closer than this (s) are the same keyframe.
 TIME_TOLERANCE = 1e-6
 
@@ -97,6 +100,9 @@ class VisualInertialSmoother:
     of keyframes kept; ``kernel``: robust kernel of relative poses ("cauchy", "huber", None).
     Cauchy by default: Huber's pull is bounded but never fades, so a gross outlier still
     shifts the trajectory by centimetres (3.4 cm against Cauchy's 0.3 in the tests).
+    ``initial_from_relative``: a new keyframe's first guess is its measured pose (not the
+    IMU's prediction) when the measured rotation agrees with the gyro's (see
+    :meth:`add_keyframe`).
     """
 
     def __init__(
@@ -107,6 +113,7 @@ class VisualInertialSmoother:
         lag: float = 3.0,
         kernel: str | None = "cauchy",
         compute_covariance: bool = False,
+        initial_from_relative: bool = True,
     ) -> None:
         if not lag > 0:
             raise ValueError(f"lag must be positive, got {lag}")
@@ -120,6 +127,8 @@ class VisualInertialSmoother:
         self.lag = float(lag)
         self.kernel = kernel
         self.compute_covariance = bool(compute_covariance)
+        self.initial_from_relative = bool(initial_from_relative)
+        self._sigma_bias_gyro = np.zeros(3)
         self._pim_params = params.preintegration(self.gravity_removed)
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(0.01)
@@ -224,6 +233,8 @@ class VisualInertialSmoother:
         values.insert(B(0), bias)
         self._times[0] = float(t)
         self._count = 1
+        # The start's gyro-bias sigma bounds the bias error in the outlier gate.
+        self._sigma_bias_gyro = np.broadcast_to(np.asarray(sigma_bias_gyro, float), 3).copy()
         self._update(graph, values, 0)
         self._cursor = float(t)
         self._pim = gtsam.PreintegratedCombinedMeasurements(self._pim_params, bias)
@@ -290,8 +301,21 @@ class VisualInertialSmoother:
             )
 
         nav = self._pim.predict(self._nav(prev), self._bias(prev))
+        pose = nav.pose()
+        if relative is not None and self.initial_from_relative:
+            # iSAM2 takes one Gauss-Newton step per update, and the robust kernel weighs the
+            # new factor by its residual at this first guess. From the IMU's prediction a
+            # second ahead a good relative pose can sit far off: EuRoC's static start with
+            # 1 s keyframes, the first at 370 sigma (Cauchy weight 1e-4), so the new pose
+            # followed the IMU (17.5 mm online; 2.7 from the measurement); room-loop 60 s:
+            # a third of them kept under 30 % of their weight. So the guess is the
+            # measurement's, unless its rotation disagrees with the gyro's (a gross outlier,
+            # which then starts from the IMU and meets its kernel at once).
+            measured = self._estimate.atPose3(X(ref)).compose(Z_dev)
+            if self._rotation_agrees(pose, measured, cov_dev):
+                pose = measured
         values = gtsam.Values()
-        values.insert(X(i), nav.pose())
+        values.insert(X(i), pose)
         values.insert(V(i), nav.velocity())
         values.insert(B(i), self._bias(prev))
         self._times[i] = t
@@ -299,6 +323,20 @@ class VisualInertialSmoother:
         self._update(graph, values, i)
         self._pim.resetIntegrationAndSetBias(self._bias(self._latest))
         return self._latest
+
+    def _rotation_agrees(self, predicted: gtsam.Pose3, measured: gtsam.Pose3, cov_dev) -> bool:
+        """Whether a measured pose's rotation is within ``ROTATION_GATE`` of the IMU's
+        prediction (covariance: the gyro's preintegrated, the start's bias sigma over the
+        interval, the measurement's): the gyro's rotation holds whatever the velocity, so a
+        gross outlier shows there."""
+        r = gtsam.Rot3.Logmap(predicted.rotation().between(measured.rotation()))
+        dt = self._pim.deltaTij()
+        cov = (
+            np.asarray(cov_dev, float)[:3, :3]
+            + self._pim.preintMeasCov()[:3, :3]
+            + np.diag((self._sigma_bias_gyro * dt) ** 2)
+        )
+        return float(r @ np.linalg.solve(cov, r)) < ROTATION_GATE
 
     # --- output --------------------------------------------------------------------------
     def predict(self, t: float | None = None) -> tuple[FloatArray, FloatArray]:
