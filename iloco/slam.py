@@ -282,13 +282,14 @@ class Slam:
             return None
         self.stats.frames += 1
         clock = {"t": event.t}
+        # Once per frame: the frame clock learns its grid from every stamp it is given.
+        capture = event.t if self.frame_clock is None else self.frame_clock.capture(event.t)
         start = time.perf_counter()
         front = self._front_end(event)
-        hint = self._rotation_hint(event.t) if self._takes_hint(front) else None
+        hint = self._rotation_hint(capture) if self._takes_hint(front) else None
         est = front.process(event) if hint is None else front.process(event, rotation_hint=hint)
         clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
         out = None
-        capture = event.t if self.frame_clock is None else self.frame_clock.capture(event.t)
         if est is not None:
             t_back = time.perf_counter()
             rec = _FrameRecord(event.t, est, capture)
@@ -528,13 +529,12 @@ class Slam:
                 self._hint_bias = np.zeros(3) if still is None else still[0]
         return np.zeros(3) if self._hint_bias is None else self._hint_bias
 
-    def _rotation_hint(self, stamp: float) -> FloatArray | None:
+    def _rotation_hint(self, capture: float) -> FloatArray | None:
         """``R_prev_from_cur`` of the camera from the gyro between the previous frame and
-        this one (their capture times on the IMU clock), bias-corrected; None for the first
-        frame or without gyro samples."""
+        this one (``capture``: this frame's capture time on the camera clock; both moved to
+        the IMU clock), bias-corrected; None for the first frame or without gyro samples."""
         from iloco.odometry.rgbd import gyro_rotation
 
-        capture = stamp if self.frame_clock is None else self.frame_clock.capture(stamp)
         t = capture - self._hint_offset()
         t_prev, self._hint_prev_t = self._hint_prev_t, t
         if t_prev is None or t <= t_prev:

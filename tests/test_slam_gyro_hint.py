@@ -94,3 +94,31 @@ def test_no_hint_when_switched_off_or_not_taken() -> None:
         slam.process(event)
     assert plain.calls == 14
     assert len(slam._gyro) == 0  # nothing buffered for a front end that takes no hint
+
+
+def test_the_frame_clock_sees_each_stamp_once_with_hints() -> None:
+    """The hint and the fusion share one capture time per frame: the frame clock learns its
+    grid from every stamp it is given, so the hint must not change the frames' times."""
+    rng = np.random.default_rng(0)
+    events = []
+    for e in _events(4.0):  # past the clock's 60-frame warm-up
+        if isinstance(e, RgbdFrame):  # send-time jitter of up to 8 ms
+            e = RgbdFrame(e.t + rng.uniform(0.0, 0.008), e.intrinsics, depth=e.depth)
+        events.append(e)
+    events.sort(key=lambda e: e.t)
+    captures = {}
+    for hint in (False, True):
+        config = SlamConfig.model_validate(
+            {
+                "time_offset": {"mode": "fixed", "fixed_s": OFFSET, "dejitter": "on"},
+                "gyro_hint": hint,
+            }
+        )
+        slam = Slam(config, metadata={}, front_end=_Hinted())
+        for event in events:
+            slam.process(event)
+        captures[hint] = np.array([rec.capture for rec in slam._frames])
+        stamps = np.array([rec.stamp for rec in slam._frames])
+    assert len(captures[True]) == len(captures[False]) == 119
+    assert np.max(np.abs(captures[False] - stamps)) > 1e-3  # the clock did de-jitter
+    np.testing.assert_array_equal(captures[True], captures[False])
