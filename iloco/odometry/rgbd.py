@@ -681,16 +681,7 @@ class RgbdOdometry:
             self._anchors = []  # a new map: nothing before it to anchor to
         if visual:
             T_world = self._anchor_keyframe(prep, T_world, track)
-            feats = prep.features.subset(np.flatnonzero(has))
-            kf = _Keyframe(
-                prep.frame.t,
-                T_world.copy(),
-                prep.frame,
-                prep.K,
-                feats,
-                prep.points[has],
-                LshIndex(feats.descriptors, self.config.match),
-            )
+            kf = _reference_keyframe(prep, T_world, self.config)
         else:
             kf = _Keyframe(
                 prep.frame.t, T_world.copy(), prep.frame, None, None, np.zeros((0, 3)), None
@@ -765,9 +756,7 @@ class RgbdOdometry:
             if cfg.degenerate_decay_free_only and P is not None:
                 # Only in the directions the alignment could not see: the others were
                 # measured (e.g. the walk toward a wall).
-                mean = cfg.degenerate_velocity_mean_tau > 0
-                target = self._mean_velocity if mean else np.zeros(6)
-                velocity = _fade_toward(velocity, target, P, fade)
+                velocity = _fade_toward(velocity, self._velocity_target(), P, fade)
             else:
                 velocity = velocity * (1.0 - fade)
         hint = self._hint_R
@@ -906,8 +895,7 @@ class RgbdOdometry:
                 self._prev_ref = _reference_keyframe(prep, T, cfg)
             refs.append(("previous frame", self._prev_ref))
         seen = {kf.t} if kf is not None else set()
-        recent = self._recent[-cfg.relocalise_keyframes :] if cfg.relocalise_keyframes else []
-        for old in reversed(recent):
+        for old in reversed(self._recent):  # at most relocalise_keyframes (_make_keyframe)
             if old.visual and old.t not in seen and old.t not in {r.t for _, r in refs}:
                 refs.append(("keyframe", old))
         return refs
@@ -1169,18 +1157,22 @@ class RgbdOdometry:
             vision.visual,
         )
 
+    def _velocity_target(self) -> FloatArray:
+        """What unmeasured directions of the velocity move at: its slow mean (a walk goes
+        on), or rest when ``degenerate_velocity_mean_tau`` turns the mean off."""
+        if self.config.degenerate_velocity_mean_tau > 0:
+            return self._mean_velocity
+        return np.zeros(6)
+
     def _free_at_mean_velocity(self, track: _Track, kf: _Keyframe, dt: float) -> FloatArray:
         """``track``'s pose (the first degenerate one after measured frames) moved, in the
         directions its alignment left free, to where the mean velocity would have put it:
         ICP kept the prediction there, which carried the last frame's velocity on, and one
         frame's velocity is noisy (a joint frame 0.5 deg off in roll is 15 deg/s)."""
-        cfg = self.config
         P = _free_directions(track.covariance)
         if P is None or self._last_T is None:
             return track.T_kf_from_cur
-        mean = cfg.degenerate_velocity_mean_tau > 0
-        target = self._mean_velocity if mean else np.zeros(6)
-        velocity = _fade_toward(self._velocity, target, P, 1.0)
+        velocity = _fade_toward(self._velocity, self._velocity_target(), P, 1.0)
         T_mean = invert_pose(kf.T_world_from_kf) @ _predict(self._last_T, velocity, dt)
         delta = se3_log(invert_pose(track.T_kf_from_cur) @ T_mean)
         D = np.diag([_ROTATION_SCALE_M] * 3 + [1.0] * 3)
@@ -1263,13 +1255,12 @@ class RgbdOdometry:
         cfg = self.config
         dt = t - self._last_t
         if dt > 1e-6:
-            mean = cfg.degenerate_velocity_mean_tau > 0
             xi = _step_velocity(
                 self._last_T,
                 T_world,
                 dt,
                 was_free if cfg.correction_not_velocity else None,
-                self._mean_velocity if mean else np.zeros(6),
+                self._velocity_target(),
             )
             self._velocity = xi
             tau = cfg.degenerate_velocity_mean_tau
