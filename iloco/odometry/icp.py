@@ -38,7 +38,13 @@ from numpy.typing import NDArray
 
 from iloco.geometry import invert_pose, project_to_so3, rotation_angle, se3_exp, se3_log
 from iloco.odometry.base import PoseEstimate, TrackingState
-from iloco.odometry.normals import DEFAULT_CONFIDENCE_WEIGHTS, DepthPyramid, build_pyramid
+from iloco.odometry.lie_kernels import compose_kernel, se3_exp_kernel, se3_log_kernel
+from iloco.odometry.normals import (
+    DEFAULT_CONFIDENCE_WEIGHTS,
+    DepthPyramid,
+    build_pyramid,
+    jit_cached,
+)
 from iloco.pipeline.prefetch import PreparedFrames
 from iloco.types import Event, Intrinsics, RgbdFrame, Trajectory
 
@@ -227,43 +233,174 @@ class _Conditioning:
     good: NDArray[np.bool_]
 
 
-def _condition(H: FloatArray, sum_w: float, scale_m: float, threshold: float) -> _Conditioning:
-    S = np.diag([1.0 / scale_m] * 3 + [1.0] * 3)
-    Hs = S @ H @ S / max(sum_w, 1e-12)
+@jit_cached
+def _condition_kernel(H, sum_w, scale_m, threshold, s, eigenvalues, vectors, good):
+    """Fills the scaling ``s`` (diagonal of S), the eigen-decomposition of ``S H S / sum_w``
+    and the observed directions (``good``) in place."""
+    for i in range(3):
+        s[i] = 1.0 / scale_m
+        s[3 + i] = 1.0
+    Hs = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            Hs[i, j] = s[i] * H[i, j] * s[j] / max(sum_w, 1e-12)
     lam, V = np.linalg.eigh(Hs)
-    return _Conditioning(S, lam, V, lam >= max(threshold, 1e-9))
+    cut = max(threshold, 1e-9)
+    for i in range(6):
+        eigenvalues[i] = lam[i]
+        good[i] = lam[i] >= cut
+        for j in range(6):
+            vectors[i, j] = V[i, j]
 
 
-def _solve(
-    H: FloatArray,
-    b: FloatArray,
-    c: _Conditioning,
-    data_variance: float,
-    prior: tuple[FloatArray, FloatArray] | None,
-    T: FloatArray,
-) -> FloatArray:
+@jit_cached
+def _solve_linear(A, r):
+    """``A^-1 r`` by Gaussian elimination with partial pivoting (small systems, in place on
+    copies: a loop compiles in a fraction of the time ``np.linalg.solve`` takes)."""
+    n = r.shape[0]
+    M = A.copy()
+    x = r.copy()
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(M[i, c]) > abs(M[p, c]):
+                p = i
+        if p != c:
+            for j in range(n):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            x[c], x[p] = x[p], x[c]
+        for i in range(c + 1, n):
+            f = M[i, c] / M[c, c]
+            for j in range(c, n):
+                M[i, j] -= f * M[c, j]
+            x[i] -= f * x[c]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for j in range(i + 1, n):
+            acc -= M[i, j] * x[j]
+        x[i] = acc / M[i, i]
+    return x
+
+
+@jit_cached
+def _step_kernel(H, b, s, vectors, good, data_variance, has_prior, T_prior_inv, info, T):
     """Gauss-Newton step from the data in its observed directions, plus the prior.
 
     Degenerate directions get no data at all: there the prior (or, without one, the current
-    estimate) decides. ``prior`` is ``(T_prior, information)``, information 6x6 on the right
-    tangent at ``T_prior``.
+    estimate) decides. ``info`` is the prior's information, 6x6 on the right tangent at the
+    prior pose (whose inverse is ``T_prior_inv``). All in the unit-free coordinates of the
+    scaling ``s``: the projection ``P`` onto the observed directions, ``P S H S P``.
     """
-    Vg = c.vectors[:, c.good]
-    P = Vg @ Vg.T
-    Hs = P @ (c.S @ H @ c.S) @ P / data_variance
-    bs = P @ (c.S @ b) / data_variance
-    if prior is None:
-        if Vg.shape[1] == 0:
-            return np.zeros(6)
-        step_s = -Vg @ np.linalg.solve(Vg.T @ Hs @ Vg, Vg.T @ bs)
+    P = np.zeros((6, 6))
+    m = 0
+    for c in range(6):
+        if good[c]:
+            m += 1
+            for i in range(6):
+                for j in range(6):
+                    P[i, j] += vectors[i, c] * vectors[j, c]
+    PA = np.zeros((6, 6))  # P S H S
+    for i in range(6):
+        for k in range(6):
+            for j in range(6):
+                PA[i, j] += P[i, k] * s[k] * H[k, j] * s[j]
+    Hs = np.zeros((6, 6))
+    bs = np.zeros(6)
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += PA[i, k] * P[k, j]
+            Hs[i, j] = acc / data_variance
+            bs[i] += P[i, j] * s[j] * b[j] / data_variance
+    step = np.zeros(6)
+    if not has_prior:
+        if m == 0:
+            return step
+        idx = np.empty(m, np.int64)
+        c = 0
+        for i in range(6):
+            if good[i]:
+                idx[c] = i
+                c += 1
+        A = np.zeros((m, m))
+        r = np.zeros(m)
+        for p in range(m):
+            for q in range(m):
+                for i in range(6):
+                    for j in range(6):
+                        A[p, q] += vectors[i, idx[p]] * Hs[i, j] * vectors[j, idx[q]]
+            for i in range(6):
+                r[p] += vectors[i, idx[p]] * bs[i]
+        x = _solve_linear(A, r)
+        for i in range(6):
+            acc = 0.0
+            for p in range(m):
+                acc += vectors[i, idx[p]] * x[p]
+            step[i] = -s[i] * acc
     else:
-        T_prior, info = prior
-        e = se3_log(invert_pose(T_prior) @ T)
-        Sinv = np.diag(1.0 / np.diag(c.S))
-        L = c.S @ info @ c.S
-        step_s = -np.linalg.solve(Hs + L, bs + L @ (Sinv @ e))
-    step = c.S @ step_s
-    return step if np.all(np.isfinite(step)) else np.zeros(6)
+        e = se3_log_kernel(compose_kernel(T_prior_inv, T))
+        M = np.empty((6, 6))
+        r = np.empty(6)
+        for i in range(6):
+            acc = bs[i]
+            for j in range(6):
+                lij = s[i] * info[i, j] * s[j]
+                M[i, j] = Hs[i, j] + lij
+                acc += lij * e[j] / s[j]
+            r[i] = acc
+        x = _solve_linear(M, r)
+        for i in range(6):
+            step[i] = -s[i] * x[i]
+    for i in range(6):
+        if not np.isfinite(step[i]):
+            return np.zeros(6)
+    return step
+
+
+@jit_cached
+def _gauss_newton_level(
+    T, sV, sN, sW, stride, rV, rN, rW, fx, fy, cx, cy, max_d, cos_n, kernel, robust_k,
+    iterations, converged, has_prior, T_prior_inv, info, recondition, have_cond,
+    threshold, inflation, s, eigenvalues, vectors, good,
+):  # fmt: skip
+    """One pyramid level of Gauss-Newton, in compiled code: each iteration associates,
+    accumulates and steps ``T <- T Exp(delta)`` until the step is below ``converged``.
+
+    The conditioning (``s``, ``eigenvalues``, ``vectors``, ``good``, updated in place) is
+    taken afresh at every iteration of a ``recondition`` level (the coarsest) and at the
+    first iteration anywhere when ``have_cond`` is false. Returns the estimate, the last
+    iteration's normal equations and statistics, the iterations done and the scale (m).
+    """
+    H = np.zeros((6, 6))
+    b = np.zeros(6)
+    n = 0
+    sum_w = sum_wr2 = sum_z = 0.0
+    scale_m = -1.0
+    done = 0
+    for _ in range(iterations):
+        H, b, n, sum_w, sum_wr2, sum_z = _accumulate(
+            T, sV, sN, sW, stride, rV, rN, rW, fx, fy, cx, cy, max_d, cos_n, kernel, robust_k
+        )
+        done += 1
+        if n < 12:
+            break
+        if recondition or not have_cond:
+            # Degeneracy is judged at the coarsest level, where 2x2-binned depth gives
+            # normals clean enough that one noisy wall does not look like a corner.
+            scale_m = max(sum_z / n, 0.2)
+            _condition_kernel(H, sum_w, scale_m, threshold, s, eigenvalues, vectors, good)
+            have_cond = True
+        variance = inflation * max(sum_wr2 / max(sum_w, 1e-12), 1e-8)
+        delta = _step_kernel(H, b, s, vectors, good, variance, has_prior, T_prior_inv, info, T)
+        T = compose_kernel(T, se3_exp_kernel(delta))
+        small = True
+        for i in range(6):
+            if abs(delta[i]) >= converged:
+                small = False
+        if small:
+            break
+    return T, H, n, sum_w, sum_wr2, done, scale_m, have_cond
 
 
 def _covariance(H: FloatArray, sigma2: float, c: _Conditioning, config: IcpConfig) -> FloatArray:
@@ -325,11 +462,15 @@ def icp_align_pyramids(
     """
     cfg = config or IcpConfig()
     T = _rigid(T_ref_from_cur_init)
-    prior = None if prior_information is None else (T.copy(), np.asarray(prior_information))
+    has_prior = prior_information is not None
+    T_prior_inv = invert_pose(T)
+    info = np.asarray(prior_information, float) if has_prior else np.zeros((6, 6))
     kernel, cos_n = association_settings(cfg)
     levels = min(len(ref.levels), len(cur.levels), cfg.levels)
     per_level = []
-    cond = None
+    s, eigenvalues, vectors = np.ones(6), np.zeros(6), np.eye(6)
+    good = np.zeros(6, np.bool_)
+    have_cond = False
     H = np.zeros((6, 6))
     n = 0
     sum_w = sum_wr2 = 0.0
@@ -339,28 +480,18 @@ def icp_align_pyramids(
         rl, cl = ref.levels[li], cur.levels[li]
         k = rl.intrinsics
         stride, max_d, robust_k = level_settings(cfg, li)
-        iters = cfg.iterations[levels - 1 - li]
-        done = 0
-        for _ in range(iters):
-            H, b, n, sum_w, sum_wr2, sum_z = _accumulate(
-                T, cl.V, cl.N, cl.W, stride, rl.V, rl.N, rl.W,
-                k.fx, k.fy, k.cx, k.cy, max_d, cos_n, kernel, robust_k,
-            )  # fmt: skip
-            done += 1
-            if n < 12:
-                break
-            if li == levels - 1 or cond is None:
-                # Degeneracy is judged at the coarsest level, where 2x2-binned depth gives
-                # normals clean enough that one noisy wall does not look like a corner.
-                scale_m = max(sum_z / n, 0.2)
-                cond = _condition(H, sum_w, scale_m, cfg.degenerate_eigen)
-            variance = cfg.covariance_inflation * max(sum_wr2 / max(sum_w, 1e-12), 1e-8)
-            delta = _solve(H, b, cond, variance, prior, T)
-            T = T @ se3_exp(delta)
-            if np.all(np.abs(delta) < cfg.converged):
-                break
+        T, H, n, sum_w, sum_wr2, done, level_scale, have_cond = _gauss_newton_level(
+            T, cl.V, cl.N, cl.W, stride, rl.V, rl.N, rl.W,
+            k.fx, k.fy, k.cx, k.cy, max_d, cos_n, kernel, robust_k,
+            cfg.iterations[levels - 1 - li], cfg.converged, has_prior, T_prior_inv, info,
+            li == levels - 1, have_cond, cfg.degenerate_eigen, cfg.covariance_inflation,
+            s, eigenvalues, vectors, good,
+        )  # fmt: skip
+        if level_scale > 0.0:
+            scale_m = level_scale
         total_iters += done
         per_level.append({"level": li, "iterations": done, "pairs": int(n)})
+    cond = _Conditioning(np.diag(s), eigenvalues, vectors, good) if have_cond else None
     # The statistics are those of the finest level's last iteration (one step before the
     # final estimate, which has converged by then): a further pass would cost a third more.
     ok = n >= cfg.min_inliers
