@@ -69,19 +69,33 @@ class Features:
 
 
 class OrbExtractor:
-    """ORB (OpenCV) with a per-cell cap, so features cover the picture."""
+    """ORB with a per-cell cap, so features cover the picture; ORB's detection done here.
+
+    ``cv2.ORB.detect`` scores (Harris) and orients every FAST corner of every level, ~5k of
+    them, though the grid keeps ~1k: the orientation (a moment over a 31-pixel disc) was most
+    of its cost. Here the same pyramid, FAST corners, border cut and Harris scores are made
+    (bit for bit: see tests/odometry/test_orb_detection.py), the grid trims the corners, and
+    only the kept ones are oriented and described. The descriptors stay OpenCV's: each
+    level's kept corners go to ``cv2.ORB.compute`` on that level's picture, so the pyramid is
+    not built a second time.
+    """
 
     def __init__(self, config: OrbConfig | None = None) -> None:
         self.config = config or OrbConfig()
         c = self.config
+        if c.edge_threshold < _HALF_PATCH:
+            raise ValueError(f"edge_threshold must be at least {_HALF_PATCH} (the patch radius)")
+        self._fast = cv2.FastFeatureDetector_create(c.fast_threshold, True)
+        # Describes corners given in one level's pixels (octave 0 of its own picture).
         self._orb = cv2.ORB_create(
             nfeatures=c.max_candidates,
             scaleFactor=c.scale_factor,
-            nlevels=c.n_levels,
+            nlevels=1,
             edgeThreshold=c.edge_threshold,
-            patchSize=31,
+            patchSize=2 * _HALF_PATCH + 1,
             fastThreshold=c.fast_threshold,
         )
+        self._scales = level_scales(c.n_levels, c.scale_factor)
         self._clahe = (
             cv2.createCLAHE(clipLimit=c.clahe_clip, tileGridSize=c.clahe_tiles)
             if c.clahe_clip
@@ -91,34 +105,123 @@ class OrbExtractor:
     def detect(self, gray: NDArray[np.uint8]) -> Features:
         """Features of a greyscale picture (H, W) uint8.
 
-        ORB returns every corner above one FAST threshold (tuned low enough for quiet
-        cells), with Harris scores and orientations; each grid cell keeps its strongest
-        ``cap``, and descriptors are computed for those only. ORB's own global cut is set
-        out of reach: with it, a busy part of the picture crowds whole cells out, and
-        refilling them with a second detection pass (ORB-SLAM's per-cell threshold) cost a
-        whole second pass over the pyramid, while scoring the extra corners costs little.
+        Every FAST corner above one threshold (tuned low enough for quiet cells) on every
+        level is scored; each grid cell keeps its strongest ``cap`` and only those are
+        oriented and described. No global cut: with one, a busy part of the picture crowds
+        whole cells out, and refilling them with a second detection pass (ORB-SLAM's
+        per-cell threshold) cost a whole second pass over the pyramid.
         """
         c = self.config
         if self._clahe is not None:
             gray = self._clahe.apply(gray)
         h, w = gray.shape
-        keypoints = self._orb.detect(gray, None)
-        if not keypoints:
+        levels = orb_pyramid(gray, self._scales, c.edge_threshold)
+        xs, ys, octave, response = [], [], [], []
+        for level, image in enumerate(levels):
+            corners = np.asarray(cv2.KeyPoint_convert(self._fast.detect(image)), np.float32)
+            x, y, r = _inside_and_harris(image, corners.reshape(-1, 2), c.edge_threshold)
+            xs.append(x)
+            ys.append(y)
+            octave.append(np.full(len(x), level, np.int32))
+            response.append(r)
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        octave, response = np.concatenate(octave), np.concatenate(response)
+        if len(x) == 0:
             return _empty()
-        uv = cv2.KeyPoint_convert(keypoints).astype(np.float64).reshape(-1, 2)
-        n = len(keypoints)
-        response = np.fromiter((k.response for k in keypoints), np.float32, n)
+        # Level-0 positions as ORB gives them (float32 products).
+        s = self._scales[octave]
+        uv = np.stack([x.astype(np.float32) * s, y.astype(np.float32) * s], 1).astype(np.float64)
         keep = grid_cap(uv, response, (w, h), c.grid, c.n_features)
-        kept, desc = self._orb.compute(gray, [keypoints[i] for i in keep.tolist()])
-        if desc is None or not kept:
-            return _empty()
-        m = len(kept)
-        return Features(
-            cv2.KeyPoint_convert(kept).astype(np.float64).reshape(-1, 2),
-            desc,
-            np.fromiter((k.octave for k in kept), np.int32, m),
-            np.fromiter((k.response for k in kept), np.float32, m),
-        )
+        x, y, octave, response, uv = x[keep], y[keep], octave[keep], response[keep], uv[keep]
+        descriptors = np.empty((len(keep), 32), np.uint8)
+        for level in np.unique(octave).tolist():
+            at = np.flatnonzero(octave == level)
+            image = levels[level]
+            angle = ic_angles(image, x[at], y[at])
+            keypoints = [
+                cv2.KeyPoint(u, v, 2.0 * _HALF_PATCH + 1, a)
+                for u, v, a in zip(x[at].tolist(), y[at].tolist(), angle.tolist(), strict=True)
+            ]
+            kept, desc = self._orb.compute(image, keypoints)
+            if desc is None or len(kept) != len(at):  # cannot happen: inside the same border
+                raise RuntimeError("ORB dropped corners inside its border")
+            descriptors[at] = desc
+        return Features(uv, descriptors, octave, response)
+
+
+#: ORB's patch radius (31-pixel patches): the orientation disc and the descriptor's extent.
+_HALF_PATCH = 15
+#: ORB's Harris window (pixels) and constant.
+_HARRIS_BLOCK = 7
+_HARRIS_K = np.float32(0.04)
+
+
+def level_scales(n_levels: int, scale_factor: float) -> NDArray[np.float32]:
+    """Each level's scale against level 0, as ORB computes it: the factor in single
+    precision raised to the level in double, rounded to single (so positions match)."""
+    f = float(np.float32(scale_factor))
+    return np.array([np.float32(f**level) for level in range(n_levels)], np.float32)
+
+
+def orb_pyramid(
+    gray: NDArray[np.uint8], scales: NDArray[np.float32], edge: int
+) -> list[NDArray[np.uint8]]:
+    """ORB's scale pyramid: level ``l`` is level ``l - 1`` resized (bilinear, exact) to the
+    picture's size over ``scales[l]``, rounded. Levels too small to hold a corner ``edge``
+    pixels inside their border are left out (ORB finds nothing there either)."""
+    h, w = gray.shape
+    levels = [gray]
+    for s in scales[1:].tolist():
+        size = (int(round(w / s)), int(round(h / s)))
+        if min(size) <= 2 * edge:
+            break
+        levels.append(cv2.resize(levels[-1], size, interpolation=cv2.INTER_LINEAR_EXACT))
+    return levels
+
+
+def harris_responses(
+    image: NDArray[np.uint8], x: NDArray[np.int64], y: NDArray[np.int64]
+) -> NDArray[np.float32]:
+    """ORB's Harris score at integer pixels (at least 4 from the border): 3x3 Sobel
+    gradients summed over a 7x7 window, ``det - 0.04 trace^2``, scaled as ORB scales it."""
+    out = np.empty(len(x), np.float32)
+    _harris_kernel(image, np.asarray(x, np.int64), np.asarray(y, np.int64), out)
+    return out
+
+
+def ic_angles(
+    image: NDArray[np.uint8], x: NDArray[np.int64], y: NDArray[np.int64]
+) -> NDArray[np.float32]:
+    """ORB's orientation (degrees, [0, 360)) at integer pixels (at least 15 from the
+    border): the direction of the intensity centroid over a disc of radius 15, through
+    OpenCV's polynomial arctangent, so descriptors come out as ORB's."""
+    out = np.empty(len(x), np.float32)
+    _angle_kernel(
+        image, np.asarray(x, np.int64), np.asarray(y, np.int64), _DISC_ROWS, _HALF_PATCH, out
+    )
+    return out
+
+
+def disc_half_widths(radius: int) -> NDArray[np.int64]:
+    """Half-width of each row ``v = 0..radius`` of ORB's orientation disc: rounded circle
+    widths up to the 45-degree row, mirrored above it so that the disc is symmetric in
+    rows and columns."""
+    u = np.zeros(radius + 2, np.int64)
+    diag = radius * np.sqrt(2.0) / 2
+    for v in range(int(np.floor(diag + 1)) + 1):
+        u[v] = int(np.round(np.sqrt(radius * radius - v * v)))
+    # Above the diagonal the rows are the transpose of the columns below it: row v reaches
+    # as far as the count of lower rows before the width first drops past v's turn.
+    v0 = 0
+    for v in range(radius, int(np.ceil(diag)) - 1, -1):
+        while u[v0] == u[v0 + 1]:
+            v0 += 1
+        u[v] = v0
+        v0 += 1
+    return u[: radius + 1]
+
+
+_DISC_ROWS = disc_half_widths(_HALF_PATCH)
 
 
 def grid_cells(
@@ -172,6 +275,106 @@ def _cap_kernel(cell, order, n_cells, cap):
             out[k] = i
             k += 1
     return out[:k]
+
+
+def _inside_and_harris(
+    image: NDArray[np.uint8], corners: NDArray[np.float32], edge: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+    """The corners (FAST's, integer-valued) at least ``edge`` pixels inside the picture
+    (ORB's border cut, ``edge <= x < w - edge``), in order, with their Harris scores."""
+    h, w = image.shape
+    return _inside_and_harris_kernel(image, corners, edge, w - edge, h - edge)
+
+
+@_jit_with_gil
+def _inside_and_harris_kernel(image, corners, lo, hi_x, hi_y):
+    n = corners.shape[0]
+    x = np.empty(n, np.int64)
+    y = np.empty(n, np.int64)
+    k = 0
+    for i in range(n):
+        u, v = corners[i, 0], corners[i, 1]
+        if u >= lo and v >= lo and u < hi_x and v < hi_y:
+            x[k] = int(u)
+            y[k] = int(v)
+            k += 1
+    x, y = x[:k].copy(), y[:k].copy()
+    r = np.empty(k, np.float32)
+    _harris_kernel(image, x, y, r)
+    return x, y, r
+
+
+@_jit_with_gil
+def _harris_kernel(image, xs, ys, out):
+    # ORB's arithmetic: integer gradient sums, then the score in single precision, scaled
+    # by (4 * block * 255)^-4.
+    half = _HARRIS_BLOCK // 2
+    scale = np.float32(1.0) / (np.float32(4 * _HARRIS_BLOCK) * np.float32(255.0))
+    scale4 = scale * scale * scale * scale
+    for i in range(xs.shape[0]):
+        a = 0
+        b = 0
+        c = 0
+        for y in range(ys[i] - half, ys[i] + half + 1):
+            for x in range(xs[i] - half, xs[i] + half + 1):
+                ne = np.int32(image[y - 1, x + 1])
+                nw = np.int32(image[y - 1, x - 1])
+                se = np.int32(image[y + 1, x + 1])
+                sw = np.int32(image[y + 1, x - 1])
+                gx = 2 * (np.int32(image[y, x + 1]) - np.int32(image[y, x - 1])) + ne - nw + se - sw
+                gy = 2 * (np.int32(image[y + 1, x]) - np.int32(image[y - 1, x])) + sw - nw + se - ne
+                a += gx * gx
+                b += gy * gy
+                c += gx * gy
+        fa, fb, fc = np.float32(a), np.float32(b), np.float32(c)
+        t = fa + fb
+        out[i] = (fa * fb - fc * fc - _HARRIS_K * t * t) * scale4
+
+
+#: OpenCV's ``fastAtan2`` polynomial (degrees), in single precision.
+_ATAN_P1 = np.float32(np.float32(0.9997878412794807) * np.float32(180 / np.pi))
+_ATAN_P3 = np.float32(np.float32(-0.3258083974640975) * np.float32(180 / np.pi))
+_ATAN_P5 = np.float32(np.float32(0.1555786518463281) * np.float32(180 / np.pi))
+_ATAN_P7 = np.float32(np.float32(-0.04432655554792128) * np.float32(180 / np.pi))
+_ATAN_EPS = np.float32(np.finfo(np.float64).eps)
+
+
+@_jit_with_gil
+def _fast_atan2(y, x):
+    ax, ay = abs(x), abs(y)
+    if ax >= ay:
+        c = ay / (ax + _ATAN_EPS)
+        c2 = c * c
+        a = (((_ATAN_P7 * c2 + _ATAN_P5) * c2 + _ATAN_P3) * c2 + _ATAN_P1) * c
+    else:
+        c = ax / (ay + _ATAN_EPS)
+        c2 = c * c
+        a = np.float32(90.0) - (((_ATAN_P7 * c2 + _ATAN_P5) * c2 + _ATAN_P3) * c2 + _ATAN_P1) * c
+    if x < 0:
+        a = np.float32(180.0) - a
+    if y < 0:
+        a = np.float32(360.0) - a
+    return a
+
+
+@_jit_with_gil
+def _angle_kernel(image, xs, ys, rows, half, out):
+    for i in range(xs.shape[0]):
+        x, y = xs[i], ys[i]
+        m10 = 0
+        m01 = 0
+        for u in range(-half, half + 1):
+            m10 += u * np.int32(image[y, x + u])
+        for v in range(1, half + 1):
+            d = rows[v]
+            dv = 0
+            for u in range(-d, d + 1):
+                below = np.int32(image[y + v, x + u])
+                above = np.int32(image[y - v, x + u])
+                dv += below - above
+                m10 += u * (below + above)
+            m01 += v * dv
+        out[i] = _fast_atan2(np.float32(m01), np.float32(m10))
 
 
 def _empty() -> Features:
