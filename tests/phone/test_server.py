@@ -67,7 +67,10 @@ def test_spec_client_pictures_depth_and_intrinsics(make_server, size, depth_size
     nals = encode_pictures(pictures, slices=slices, keyint=4)
     if slices > 1:
         assert all(sum((n[4] & 0x1F) in (1, 5) for n in p) >= 2 for p in nals)
-    st, live = make_server()
+    # Room for every picture in the live queue: this test is about pairing, and with the
+    # default back-pressure (one frame waiting) a collector thread that a loaded machine
+    # schedules late loses pictures (6 of 8 arrived once, with a demo running beside).
+    st, live = make_server(live_max_frames=len(pictures))
     with connect(st.server.video_port) as sock:
         send_pictures(sock, nals, *depth_size)
     [record] = st.wait_finished(1)
