@@ -48,6 +48,10 @@ def make_front_end(mode: str, metadata: dict | None = None, config=None) -> Odom
         from iloco.slam import Slam
 
         return Slam(config, metadata=metadata)
+    if mode == "vo":
+        from iloco.odometry.rgbd import RgbdOdometry, config_for_source
+
+        return RgbdOdometry(config_for_source(metadata))
     try:
         return getattr(importlib.import_module(module), cls)()
     except ModuleNotFoundError as err:

@@ -556,9 +556,9 @@ class Slam:
             if kind == "auto":
                 kind = "vo" if frame.colour is not None else "icp"
             if kind == "vo":
-                from iloco.odometry.rgbd import RgbdOdometry
+                from iloco.odometry.rgbd import RgbdOdometry, config_for_source
 
-                self._front = RgbdOdometry()
+                self._front = RgbdOdometry(config_for_source(self.metadata))
             else:
                 from iloco.odometry.icp import DepthIcpOdometry
 

@@ -38,3 +38,14 @@ def test_run_defaults_to_fused_and_config_dump():
     result = runner.invoke(app, ["config", "dump"])
     assert result.exit_code == 0
     assert "keyframe_interval_s" in result.output and "time_offset" in result.output
+
+
+def test_vo_mode_turns_speed_checks_off_for_invented_frame_times() -> None:
+    """A folder of numbered images gets nominal stamps (i / 30 s): ``iloco run --mode vo``
+    and the Slam's front end must not judge its wide steps by them (Kinect: 21 m/s)."""
+    from iloco.run import make_front_end
+
+    nominal = make_front_end("vo", {"timing": "nominal"})
+    assert nominal.config.max_speed is None and nominal.config.max_angular_rate is None
+    captured = make_front_end("vo", {"timing": "capture"})
+    assert captured.config.max_speed is not None and captured.config.max_angular_rate is not None

@@ -30,7 +30,13 @@ also see much less of it.
 
 A frame that vision cannot track against its keyframe is tried against the previous frame
 and the last few keyframes (relocalisation) before the fallback or a loss; when one of them
-tracks it well, it becomes the keyframe. A weak visual pose that ICP from the prediction
+tracks it well, it becomes the keyframe. When none does (or depth overrules a weak pose),
+the frame and its keyframe are detected again with more features (``retry_features_factor``;
+the keyframe's once) and tracked once more: a wide step leaves a small overlap, whose share
+of a capped detection can be too few; the retry's pose stands only when the keyframe's view
+has mostly left the picture (otherwise the texture is weak, not the overlap small). Sources
+whose frame times are invented turn the speed checks off (:func:`config_for_source`).
+A weak visual pose that ICP from the prediction
 contradicts is checked by ICP from the visual pose too: ICP converges only near its start.
 A caller with a gyro may pass the rotation since the previous frame
 (``process(frame, rotation_hint=R)``, :func:`gyro_rotation`): the prediction takes it.
@@ -242,6 +248,48 @@ class RgbdVoConfig:
     #: A relocalised track replaces the keyframe: it needs this many inliers (weak ones
     #: would make every frame on a plain wall a keyframe, each adding its error).
     relocalise_min_inliers: int = 60
+    #: Dense retry: a frame that vision cannot track against its keyframe nor relocalise is
+    #: detected again with this many times ``orb.n_features``, and so is the keyframe (once
+    #: per keyframe, kept), and tracked once more before the fallback or a loss (<= 1: off).
+    #: A wide baseline leaves a small overlap, whose share of a capped detection can fall
+    #: below ``min_inliers`` (Kinect, 0.7 m steps: 14-18 inliers at 1000 features, 49-217
+    #: at 3000). Too many more features also hurt: unguided matching's ratio test then
+    #: drops true matches among similar descriptors (Kinect: tracking fails from 3500 on).
+    #: A frame the retry tracks becomes the keyframe (the old one does not track it at the
+    #: configured count, so neither would the next frames).
+    retry_features_factor: float = 3.0
+    #: ... only when the frame's detection reached this fraction of ``orb.n_features``
+    #: (the grid's caps were full: there are more corners to find; a plain wall's picture
+    #: has no more to give) ...
+    retry_min_fill: float = 0.9
+    #: ... and at most this many failed retries per keyframe (a stretch of frames on weak
+    #: texture the fallback tracks against one keyframe pays for one dense detection, not
+    #: one per frame).
+    retry_max_failures: int = 1
+    #: ... and a retry's pose counts only when it puts at most this fraction of the
+    #: keyframe's map points in the picture: the view has moved on, which is what more
+    #: features make up for. With the view still in the picture, vision failed on weak
+    #: texture, where more features are fainter corners and their poses worse than depth
+    #: ICP's (simulated textureless walk: overlap 0.8-1.0 and up to 11 cm / 4.8 deg off in
+    #: one step, which made the ATE worse; Kinect wide steps: 0.37-0.42).
+    retry_max_overlap: float = 0.7
+    #: The dense retry also when depth ICP overrules a weak visual pose (``weak_inliers``);
+    #: its pose then stands only when it is not weak itself.
+    retry_weak: bool = True
+
+
+def config_for_source(metadata: dict | None, config: RgbdVoConfig | None = None) -> RgbdVoConfig:
+    """``config`` (the defaults when None) as a source's metadata needs it.
+
+    Frame times a source invents (``timing: "nominal"``, e.g. frame i at i / 30 s for a
+    folder of numbered images) say nothing of how fast the camera moved between frames:
+    the speed and turn-rate checks (``max_speed``, ``max_angular_rate``) are then off,
+    or every wide step (Kinect: 0.7 m "in 1/30 s", 21 m/s) would be called implausible.
+    """
+    config = config or RgbdVoConfig()
+    if metadata is not None and str(metadata.get("timing", "")).lower() == "nominal":
+        config = replace(config, max_speed=None, max_angular_rate=None)
+    return config
 
 
 @dataclass
@@ -266,6 +314,10 @@ class _Keyframe:
     index: LshIndex | None
     #: Inliers of the first frame tracked against this keyframe (the overlap's 100 %).
     first_inliers: int | None = None
+    #: The same view detected with more features (the dense retry), built when first needed.
+    dense: _Keyframe | None = None
+    #: Dense retries against this keyframe that failed.
+    retry_failures: int = 0
 
     @property
     def visual(self) -> bool:
@@ -498,6 +550,7 @@ class RgbdOdometry:
     ) -> None:
         self.config = config or RgbdVoConfig()
         self._extractor = OrbExtractor(self.config.orb)
+        self._dense_extractor: OrbExtractor | None = None  # the dense retry's, when needed
         if isinstance(fallback, str):
             if fallback != "auto":
                 raise ValueError("fallback must be a callable, an Odometry, 'auto' or None")
@@ -601,11 +654,17 @@ class RgbdOdometry:
         timings: dict[str, float] = {}
         self._prepared.put(frame, (self._prepare(frame, timings), timings))
 
-    def _prepare(self, frame: RgbdFrame, timings: dict[str, float] | None = None) -> _FramePrep:
+    def _prepare(
+        self,
+        frame: RgbdFrame,
+        timings: dict[str, float] | None = None,
+        extractor: OrbExtractor | None = None,
+    ) -> _FramePrep:
         clock = _Clock(self.timings if timings is None else timings)
+        extractor = extractor or self._extractor
         if frame.colour is None:
             K = frame.intrinsics
-            empty = self._extractor.detect(np.zeros((8, 8), np.uint8))
+            empty = extractor.detect(np.zeros((8, 8), np.uint8))
             return _FramePrep(frame, K, empty, np.zeros((0, 3)), np.zeros(0))
         gray = cv2.cvtColor(frame.colour, cv2.COLOR_RGB2GRAY)
         K = frame.intrinsics
@@ -615,7 +674,7 @@ class RgbdOdometry:
             gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
             K = K.scaled(w, h)
         clock("grey")
-        features = self._extractor.detect(gray)
+        features = extractor.detect(gray)
         clock("orb")
         z = depth_at(features.uv, K, frame, self.config)
         points = np.stack(
@@ -784,6 +843,8 @@ class RgbdOdometry:
             if track is None:
                 reasons.append(why)
                 found = self._relocalise(prep, T_pred, guide)
+                if found is None:
+                    found = self._retry_dense(prep, kf, T_kf_from_pred, guide, reasons)
                 if found is not None:
                     kf, track, relocalised = found
                     T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_pred
@@ -797,9 +858,16 @@ class RgbdOdometry:
                 elif track.inliers < cfg.weak_inliers and trusted:
                     checked = self._check_weak_vision(prep, kf, T_kf_from_pred, track)
                     if checked is not None:
-                        track, why = checked
-                        reasons.append(why)
-                        checked_fallback = True
+                        reasons.append(checked[1])
+                        dense = None
+                        if cfg.retry_weak and not relocalised:
+                            # Depth overruled weak vision: more features may make it strong.
+                            dense = self._retry_dense(prep, kf, T_kf_from_pred, guide, reasons)
+                        if dense is not None and dense[1].inliers >= cfg.weak_inliers:
+                            kf, track, relocalised = dense
+                        else:
+                            track = checked[0]
+                            checked_fallback = True
                 if track is not None and track.method == "vo" and track.inliers < cfg.joint_inliers:
                     track = self._track_joint(prep, kf, T_kf_from_pred, track) or track
         if track is None and self.has_fallback and prep.frame.depth is not None:
@@ -834,7 +902,9 @@ class RgbdOdometry:
         info["method"] = track.method
         if reasons:
             info["vision_failed"] = "; ".join(reasons)
-        if relocalised and track.method == "vo":
+        if relocalised == _DENSE_RETRY and track.method == "vo":
+            info["dense_retry"] = True
+        elif relocalised and track.method == "vo":
             info["relocalised"] = relocalised
         if hint is not None:
             info["rotation_hint"] = True
@@ -917,6 +987,62 @@ class RgbdOdometry:
                 continue
             return ref, track, name
         return None
+
+    def _retry_dense(
+        self,
+        prep: _FramePrep,
+        kf: _Keyframe,
+        T_kf_from_pred: FloatArray,
+        guide: bool,
+        reasons: list[str],
+    ) -> tuple[_Keyframe, _Track, str] | None:
+        """Vision failed against the keyframe and in relocalisation: detect this frame and the
+        keyframe again with ``retry_features_factor`` times the features and track once more.
+
+        A capped detection spreads its features over the whole picture; when the views
+        overlap little (a wide baseline), the overlap's share of them can be too small to
+        track although the pictures have the corners. Returns the keyframe's dense reference
+        (same frame and pose, more points), the track and :data:`_DENSE_RETRY`; None when
+        the retry is off, not worth it (``retry_min_fill``, ``retry_max_failures``) or fails
+        (why: appended to ``reasons``).
+        """
+        cfg = self.config
+        if (
+            cfg.retry_features_factor <= 1.0
+            or len(prep.features) < cfg.retry_min_fill * cfg.orb.n_features
+            or kf.retry_failures >= cfg.retry_max_failures
+            or kf.frame.colour is None
+        ):
+            return None
+        clock = _Clock(self.timings)
+        if self._dense_extractor is None:
+            n_dense = int(round(cfg.orb.n_features * cfg.retry_features_factor))
+            self._dense_extractor = OrbExtractor(replace(cfg.orb, n_features=n_dense))
+        spent: dict[str, float] = {}
+        if kf.dense is None:
+            kf_prep = self._prepare(kf.frame, spent, self._dense_extractor)
+            kf.dense = _reference_keyframe(kf_prep, kf.T_world_from_kf, cfg)
+        dense_prep = self._prepare(prep.frame, spent, self._dense_extractor)
+        clock("retry_prepare")
+        track, why = None, "keyframe has no dense map"
+        # Guided matching first, then over the whole picture: around a wrong prediction
+        # (the step this frame failed on may be one) the denser features still fill the
+        # windows, with wrong matches (Kinect, 3500 features: 5 inliers of 43).
+        for guided in (True, False) if guide else (False,):
+            if track is None and kf.dense.visual:
+                track, why = self._track_visual(dense_prep, kf.dense, T_kf_from_pred, guided)
+        overlap = 1.0
+        if track is not None:
+            why = self._implausible(kf.T_world_from_kf @ track.T_kf_from_cur, prep.frame.t)
+            overlap = view_overlap(invert_pose(track.T_kf_from_cur), kf.points, prep.K)
+            if not why and overlap > cfg.retry_max_overlap:
+                why = f"the keyframe's view is still in the picture ({overlap:.0%}): weak texture"
+        if track is None or why:
+            kf.retry_failures += 1
+            reasons.append(f"dense retry: {why}")
+            return None
+        track.info.update(dense_features=len(dense_prep.features), overlap=overlap)
+        return kf.dense, track, _DENSE_RETRY
 
     def _track_visual(
         self, prep: _FramePrep, kf: _Keyframe, T_kf_from_pred: FloatArray, guide: bool
@@ -1329,6 +1455,10 @@ class RgbdOdometry:
         )
 
 
+#: What :meth:`RgbdOdometry._retry_dense` names its tracks (they become keyframes, as
+#: relocalised ones do).
+_DENSE_RETRY = "dense retry"
+
 #: Rotations are judged as the motion of points this far away (m) when deciding which
 #: directions of a motion an alignment saw.
 _ROTATION_SCALE_M = 2.0
@@ -1382,6 +1512,17 @@ def _to_colour_pixels(uv: FloatArray, K: Intrinsics, frame: RgbdFrame) -> FloatA
     return np.stack(
         [(uv[:, 0] - K.cx) / K.fx * C.fx + C.cx, (uv[:, 1] - K.cy) / K.fy * C.fy + C.cy], axis=1
     )
+
+
+def view_overlap(T_cam_from_ref: FloatArray, points: FloatArray, K: Intrinsics) -> float:
+    """The fraction of a reference's points (M, 3, in its camera frame) that a camera at
+    ``T_cam_from_ref`` sees in front of it and inside its picture (0 without points): how
+    much of the reference's view is still in this one."""
+    if len(points) == 0:
+        return 0.0
+    uv = _project(T_cam_from_ref, points, K.matrix)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+    return float(np.mean(inside))
 
 
 def _project(T_cam_from_ref: FloatArray, points: FloatArray, K: FloatArray) -> FloatArray:

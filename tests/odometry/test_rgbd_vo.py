@@ -18,7 +18,7 @@ from iloco.odometry.features import (
     match,
     match_candidates,
 )
-from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, depth_at
+from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, config_for_source, depth_at
 from iloco.types import Intrinsics, RgbdFrame
 
 
@@ -292,23 +292,30 @@ def test_3dscanner_vo_with_icp_fallback_against_arkit(shared_data):
     assert ate <= 0.04, ate
 
 
-def _kinect_step_errors(shared_data, n_features: int) -> list[tuple[float, float]]:
-    """The front end on the five Kinect frames: each step's error against pose.txt (m, deg)."""
+def _kinect_step_errors(
+    shared_data, lost: list[int] | None = None, **changes
+) -> list[tuple[float, float]]:
+    """The front end on the five Kinect frames: each step's error against pose.txt (m, deg).
+
+    The configuration is what ``iloco run`` gives this source (:func:`config_for_source`:
+    its frame times are nominal, 1/30 s for steps of up to 0.7 m, so no speed check), with
+    ``changes`` (``n_features`` goes to the ORB configuration). No frame may be lost, unless
+    ``lost`` is given: the lost frames' indices are then put in it."""
     from iloco.sources.registry import open_source
 
     source = open_source(
         shared_data("kinect-rgbd-5"), fx=518.0, fy=519.0, cx=325.5, cy=253.5, depth_scale=1000
     )
-    # Frame times are nominal (1/30 s) for steps of up to 0.7 m: no speed check.
-    config = replace(
-        RgbdVoConfig(),
-        max_speed=None,
-        max_angular_rate=None,
-        orb=replace(RgbdVoConfig().orb, n_features=n_features),
-    )
-    vo = RgbdOdometry(config)
+    config = config_for_source(source.metadata)
+    if "n_features" in changes:
+        config = replace(config, orb=replace(config.orb, n_features=changes.pop("n_features")))
+    vo = RgbdOdometry(replace(config, **changes))
     estimates = _run(vo, source.events())
-    assert all(e.state is not TrackingState.LOST for e in estimates)
+    lost_now = [i for i, e in enumerate(estimates) if e.state is TrackingState.LOST]
+    if lost is None:
+        assert not lost_now, lost_now
+    else:
+        lost.extend(lost_now)
     est, ref = vo.trajectory().poses, source.reference().poses
     assert len(est) == len(ref) == 5
     errors = []
@@ -321,28 +328,55 @@ def _kinect_step_errors(shared_data, n_features: int) -> list[tuple[float, float
 
 
 def test_kinect_relative_poses(shared_data):
-    """Five Kinect frames with wide baselines: each step within 6 cm / 1.5 deg of pose.txt.
+    """Five Kinect frames with wide baselines, at the defaults: each step within 6 cm /
+    1.5 deg of pose.txt.
 
     The 640x480 pictures have depth on 68 % of their pixels and overlap by 30-75 %: at the
-    default 1000 features the 0.7 m steps leave 14-18 inliers (fewer than ``min_inliers``)
-    and every step fails. Measured (step 0 / worst of steps 1-3): 2500 features 2.9 cm
-    1.09 deg / 2.4 cm 0.74 deg; 3000 features 2.7 cm 1.04 deg / 2.3 cm 0.75 deg; from 3500
-    features on, unguided LSH matching finds fewer true matches and tracking fails again.
-    pose.txt is itself off on step 0 (see the xfail below): the margin there is the joint
-    solve's, while PnP alone is 4.8 cm from it."""
-    for i, (dist, angle) in enumerate(_kinect_step_errors(shared_data, 3000)):
+    default 1000 features the 0.7 m steps leave 13-18 inliers (fewer than ``min_inliers``)
+    and vision fails; the dense retry (3000 features in frame and keyframe) tracks them.
+    Measured (cm / deg, steps 0-3): 2.7 / 1.04, 2.3 / 0.75, 2.3 / 0.47, 1.7 / 0.23
+    (without the retry: 39.9 / 25.0, 73.1 / 6.5, 72.5 / 7.3, 23.1 / 3.9, three frames
+    lost). Retry factors 2.5-5 pass; at 2 step 0 has 37 inliers, weak, and depth ICP
+    replaces it (8.7 cm / 2.9 deg: see the xfail below). pose.txt is itself off on step 0:
+    the margin there is the joint solve's, while PnP alone is 4.8 cm from it."""
+    for i, (dist, angle) in enumerate(_kinect_step_errors(shared_data)):
+        assert dist <= 0.06, (i, dist, angle)
+        assert angle <= 1.5, (i, dist, angle)
+
+
+def test_kinect_fails_at_the_defaults_without_the_dense_retry(shared_data):
+    """The retry is what tracks the wide steps: without it frames 2-4 are lost and every
+    step is off by more than 20 cm."""
+    lost: list[int] = []
+    errors = _kinect_step_errors(shared_data, lost, retry_features_factor=1.0)
+    assert lost == [2, 3, 4]
+    assert all(dist > 0.2 for dist, _ in errors), errors
+
+
+def test_kinect_relative_poses_at_3000_features_without_the_retry(shared_data):
+    """3000 features everywhere (no retry needed): each step within 6 cm / 1.5 deg.
+
+    Measured (step 0 / worst of steps 1-3): 2500 features 2.9 cm 1.09 deg / 2.4 cm
+    0.74 deg; 3000 features 2.7 cm 1.04 deg / 2.3 cm 0.75 deg. From 3500 features on,
+    tracking failed: the prediction (nominal times: the camera at rest) is wrong by the
+    whole step, yet the denser features fill its 30 px windows with 40+ wrong matches, so
+    guided matching is taken and whole-picture matching never tried (the dense retry tries
+    both)."""
+    errors = _kinect_step_errors(shared_data, n_features=3000, retry_features_factor=1.0)
+    for i, (dist, angle) in enumerate(errors):
         assert dist <= 0.06, (i, dist, angle)
         assert angle <= 1.5, (i, dist, angle)
 
 
 def test_kinect_steps_after_the_turn_with_fewer_features(shared_data):
-    """Steps 1-3 (0.73, 0.73, 0.23 m; 4-7 deg) within 6 cm / 1.5 deg at 2000 features.
+    """Steps 1-3 (0.73, 0.73, 0.23 m; 4-7 deg) within 6 cm / 1.5 deg at 2000 features
+    (dense retry off).
 
     Here vision's step 0 is weak (37 inliers) and depth ICP from the prediction, held near
     it by the motion model, disagreed and replaced it with a pose that had not moved: every
     later frame was then matched against frame 0 across 0.7-1.1 m and lost. ICP started
     from vision's pose as well, and relocalisation against the previous frame, keep them."""
-    errors = _kinect_step_errors(shared_data, 2000)
+    errors = _kinect_step_errors(shared_data, n_features=2000, retry_features_factor=1.0)
     for i in (1, 2, 3):
         assert errors[i][0] <= 0.06, (i, errors)
         assert errors[i][1] <= 1.5, (i, errors)
@@ -359,7 +393,8 @@ def test_kinect_steps_after_the_turn_with_fewer_features(shared_data):
     "from colour edges at every depth) and a camera offset would have to be 13 cm",
 )
 def test_kinect_turn_with_fewer_features(shared_data):
-    """Kinect step 0 (the 25 deg turn) within 6 cm / 1.5 deg of pose.txt at 2000 features."""
-    errors = _kinect_step_errors(shared_data, 2000)
+    """Kinect step 0 (the 25 deg turn) within 6 cm / 1.5 deg of pose.txt at 2000 features
+    (dense retry off)."""
+    errors = _kinect_step_errors(shared_data, n_features=2000, retry_features_factor=1.0)
     assert errors[0][0] <= 0.06, errors
     assert errors[0][1] <= 1.5, errors
