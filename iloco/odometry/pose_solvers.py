@@ -9,6 +9,9 @@ small synthetic cases:
 * :func:`refine_pose` — Gauss-Newton on reprojection (and optionally depth) residuals with a
   Huber loss; it also returns the pose covariance from the Jacobian.
 
+The per-frame loops (RANSAC's hypotheses, Gauss-Newton's iterations) run in compiled code:
+in numpy, each call on a 3x3 or 6x6 matrix cost more than its arithmetic.
+
 Perturbations: :func:`refine_pose` updates ``T_cam_from_ref <- exp(delta) T_cam_from_ref``
 (left, ``delta = (omega, v)``). Then ``T_ref_from_cam <- T_ref_from_cam exp(-delta)``: the
 covariance of ``delta`` is the covariance of ``T_ref_from_cam`` under GTSAM's right
@@ -22,7 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from iloco.geometry import invert_pose, se3_exp, se3_log, so3_log
+from iloco.geometry import invert_pose, se3_log, so3_log
+from iloco.odometry.lie_kernels import compose_kernel, se3_exp_kernel
 from iloco.odometry.normals import jit_cached
 
 FloatArray = NDArray[np.float64]
@@ -43,30 +47,129 @@ def kabsch(src: ArrayLike, dst: ArrayLike, weights: ArrayLike | None = None) -> 
     q0 = w @ Q
     H = (P - p0).T @ ((Q - q0) * w[:, None])
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d if d != 0 else 1.0]) @ U.T
+    V = Vt.T
+    # det(V U^T) is +-1: its sign from the written-out determinant, and the fix as a column
+    # scale (the same numbers as multiplying by diag(1, 1, d)).
+    M = V @ U.T
+    det = (
+        M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+        - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+        + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])
+    )
+    if det < 0:
+        V = V * np.array([1.0, 1.0, -1.0])
+        R = V @ U.T
+    else:
+        R = M
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = q0 - R @ p0
     return T
 
 
-def _kabsch_batch(P: FloatArray, Q: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Kabsch for M minimal samples at once: (M, k, 3) x2 -> rotations (M,3,3), shifts (M,3)."""
-    p0 = P.mean(axis=1)
-    q0 = Q.mean(axis=1)
-    H = np.swapaxes(P - p0[:, None], 1, 2) @ (Q - q0[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    V = np.swapaxes(Vt, 1, 2)
-    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
-    d[d == 0] = 1.0
-    D = np.zeros((len(P), 3, 3))
-    D[:, 0, 0] = 1.0
-    D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = V @ D @ np.swapaxes(U, 1, 2)
-    t = q0 - (R @ p0[:, :, None])[:, :, 0]
-    return R, t
+@jit_cached
+def _horn_rotation(S, R):
+    """The rotation ``R`` (3x3, written into) maximising ``trace(R^T S^T)`` for the cross-
+    covariance ``S = sum p q^T`` of centred points: Horn's unit quaternion, the eigenvector of
+    the largest eigenvalue of a symmetric 4x4 matrix, found by cyclic Jacobi rotations (a
+    small loop: no LAPACK call to compile). The same rotation as :func:`kabsch`'s SVD with its
+    determinant fix, to rounding."""
+    N = np.empty((4, 4))
+    N[0, 0] = S[0, 0] + S[1, 1] + S[2, 2]
+    N[1, 1] = S[0, 0] - S[1, 1] - S[2, 2]
+    N[2, 2] = -S[0, 0] + S[1, 1] - S[2, 2]
+    N[3, 3] = -S[0, 0] - S[1, 1] + S[2, 2]
+    N[0, 1] = N[1, 0] = S[1, 2] - S[2, 1]
+    N[0, 2] = N[2, 0] = S[2, 0] - S[0, 2]
+    N[0, 3] = N[3, 0] = S[0, 1] - S[1, 0]
+    N[1, 2] = N[2, 1] = S[0, 1] + S[1, 0]
+    N[1, 3] = N[3, 1] = S[2, 0] + S[0, 2]
+    N[2, 3] = N[3, 2] = S[1, 2] + S[2, 1]
+    V = np.eye(4)
+    scale = 0.0
+    for i in range(4):
+        for j in range(4):
+            scale += N[i, j] * N[i, j]
+    for _ in range(30):
+        off = 0.0
+        for i in range(4):
+            for j in range(i + 1, 4):
+                off += N[i, j] * N[i, j]
+        if off <= 1e-30 * scale or off == 0.0:
+            break
+        for p in range(4):
+            for q in range(p + 1, 4):
+                apq = N[p, q]
+                if apq == 0.0:
+                    continue
+                tau = (N[q, q] - N[p, p]) / (2.0 * apq)
+                sg = 1.0 if tau >= 0.0 else -1.0
+                t = sg / (abs(tau) + np.sqrt(1.0 + tau * tau))
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = t * c
+                for k in range(4):  # columns p, q
+                    akp, akq = N[k, p], N[k, q]
+                    N[k, p] = c * akp - s * akq
+                    N[k, q] = s * akp + c * akq
+                for k in range(4):  # rows p, q
+                    apk, aqk = N[p, k], N[q, k]
+                    N[p, k] = c * apk - s * aqk
+                    N[q, k] = s * apk + c * aqk
+                for k in range(4):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
+    best = 0
+    for i in range(1, 4):
+        if N[i, i] > N[best, best]:
+            best = i
+    w, x, y, z = V[0, best], V[1, best], V[2, best], V[3, best]
+    nq = w * w + x * x + y * y + z * z
+    w, x, y, z = w / np.sqrt(nq), x / np.sqrt(nq), y / np.sqrt(nq), z / np.sqrt(nq)
+    R[0, 0] = w * w + x * x - y * y - z * z
+    R[1, 1] = w * w - x * x + y * y - z * z
+    R[2, 2] = w * w - x * x - y * y + z * z
+    R[0, 1] = 2.0 * (x * y - w * z)
+    R[1, 0] = 2.0 * (x * y + w * z)
+    R[0, 2] = 2.0 * (x * z + w * y)
+    R[2, 0] = 2.0 * (x * z - w * y)
+    R[1, 2] = 2.0 * (y * z - w * x)
+    R[2, 1] = 2.0 * (y * z + w * x)
+
+
+@jit_cached
+def _score_hypotheses(P, Q, thr2, idx, inl, counts):
+    """For each 3-point sample ``idx[k]``: its least-squares rigid fit (:func:`_horn_rotation`)
+    and which of all matches it explains within ``thr2`` (``inl[k]``, ``counts[k]``)."""
+    S = np.empty((3, 3))
+    R = np.empty((3, 3))
+    for k in range(idx.shape[0]):
+        i0, i1, i2 = idx[k, 0], idx[k, 1], idx[k, 2]
+        p0 = np.empty(3)
+        q0 = np.empty(3)
+        for a in range(3):
+            p0[a] = (P[i0, a] + P[i1, a] + P[i2, a]) / 3.0
+            q0[a] = (Q[i0, a] + Q[i1, a] + Q[i2, a]) / 3.0
+        for a in range(3):
+            for b in range(3):
+                S[a, b] = (
+                    (P[i0, a] - p0[a]) * (Q[i0, b] - q0[b])
+                    + (P[i1, a] - p0[a]) * (Q[i1, b] - q0[b])
+                    + (P[i2, a] - p0[a]) * (Q[i2, b] - q0[b])
+                )
+        _horn_rotation(S, R)
+        t0 = q0[0] - (R[0, 0] * p0[0] + R[0, 1] * p0[1] + R[0, 2] * p0[2])
+        t1 = q0[1] - (R[1, 0] * p0[0] + R[1, 1] * p0[1] + R[1, 2] * p0[2])
+        t2 = q0[2] - (R[2, 0] * p0[0] + R[2, 1] * p0[1] + R[2, 2] * p0[2])
+        c = 0
+        for i in range(P.shape[0]):
+            rx = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2] + t0 - Q[i, 0]
+            ry = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2] + t1 - Q[i, 1]
+            rz = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2] + t2 - Q[i, 2]
+            ok = rx * rx + ry * ry + rz * rz < thr2[i]
+            inl[k, i] = ok
+            c += ok
+        counts[k] = c
 
 
 @dataclass(frozen=True)
@@ -76,6 +179,9 @@ class RansacResult:
     T: FloatArray
     inliers: NDArray[np.bool_]
     iterations: int
+    #: :func:`pnp_ransac`: every input's reprojection error (px) at ``T``, which its inliers
+    #: were judged by (so that a caller scoring hypotheses need not project them again).
+    errors: FloatArray | None = None
 
     @property
     def n_inliers(self) -> int:
@@ -93,17 +199,17 @@ def ransac_rigid(
     """``T_dst_from_src`` of 3D-3D matches with outliers (RANSAC on 3-point Kabsch).
 
     ``threshold`` (m) may be one value or one per match (e.g. growing with depth, as depth
-    noise does). Hypotheses are drawn and scored in batches, so a few hundred cost about a
-    millisecond; the winner is refitted on its inliers. None when fewer than 3 matches or
-    no hypothesis gets 3 inliers.
+    noise does). Hypotheses are drawn in batches and fitted and scored in compiled code
+    (:func:`_score_hypotheses`); the winner is refitted on its inliers (:func:`kabsch`).
+    None when fewer than 3 matches or no hypothesis gets 3 inliers.
     """
-    P = np.asarray(src, dtype=float)
-    Q = np.asarray(dst, dtype=float)
+    P = np.ascontiguousarray(src, dtype=float)
+    Q = np.ascontiguousarray(dst, dtype=float)
     n = len(P)
     if n < 3:
         return None
     rng = np.random.default_rng(0) if rng is None else rng
-    thr2 = np.broadcast_to(np.asarray(threshold, dtype=float) ** 2, (n,))
+    thr2 = np.ascontiguousarray(np.broadcast_to(np.asarray(threshold, dtype=float) ** 2, (n,)))
     best_inl = np.zeros(n, dtype=bool)
     best_count = 0
     done = 0
@@ -123,10 +229,9 @@ def ransac_rigid(
         done += m
         if len(idx) == 0:
             continue
-        R, t = _kabsch_batch(P[idx], Q[idx])
-        res = P[None] @ np.swapaxes(R, 1, 2) + (t[:, None] - Q[None])
-        inl = np.sum(res * res, axis=2) < thr2[None]
-        counts = inl.sum(axis=1)
+        inl = np.empty((len(idx), n), dtype=np.bool_)
+        counts = np.empty(len(idx), dtype=np.int64)
+        _score_hypotheses(P, Q, thr2, np.ascontiguousarray(idx, dtype=np.int64), inl, counts)
         k = int(np.argmax(counts))
         if counts[k] > best_count:
             best_count = int(counts[k])
@@ -142,8 +247,8 @@ def ransac_rigid(
     for _ in range(2):
         res = P @ T[:3, :3].T + T[:3, 3] - Q
         inl = np.sum(res * res, axis=1) < thr2
-        if inl.sum() < 3:
-            break
+        if inl.sum() < 3 or np.array_equal(inl, best_inl):
+            break  # (the same inliers would give the same refit again)
         best_inl = inl
         T = kabsch(P[best_inl], Q[best_inl])
     return RansacResult(T, best_inl, done)
@@ -194,7 +299,7 @@ def pnp_ransac(
     err = reprojection_errors(T, X, x, Km)
     mask = err < threshold_px
     del T_guess  # documented: a hint only; AP3P has no use for it
-    return RansacResult(T, mask, int(max_iterations))
+    return RansacResult(T, mask, int(max_iterations), err)
 
 
 def reprojection_errors(
@@ -348,6 +453,97 @@ def _refine_terms(
     return cost
 
 
+@jit_cached
+def _solve_damped(H, lam, g, step):
+    """``step = -(H + lam diag(diag(H) + 1e-9))^-1 g`` (6x6) by Gaussian elimination with
+    partial pivoting; False when a pivot vanishes (the singular case)."""
+    A = np.empty((6, 7))
+    for i in range(6):
+        for j in range(6):
+            A[i, j] = H[i, j]
+        A[i, i] = H[i, i] + lam * (H[i, i] + 1e-9)
+        A[i, 6] = -g[i]
+    for c in range(6):
+        p = c
+        for r in range(c + 1, 6):
+            if abs(A[r, c]) > abs(A[p, c]):
+                p = r
+        if A[p, c] == 0.0 or not np.isfinite(A[p, c]):
+            return False
+        if p != c:
+            for j in range(c, 7):
+                A[c, j], A[p, j] = A[p, j], A[c, j]
+        for r in range(c + 1, 6):
+            f = A[r, c] / A[c, c]
+            for j in range(c + 1, 7):
+                A[r, j] -= f * A[c, j]
+    for i in range(5, -1, -1):
+        acc = A[i, 6]
+        for j in range(i + 1, 6):
+            acc -= A[i, j] * step[j]
+        step[i] = acc / A[i, i]
+    return True
+
+
+@jit_cached
+def _refine_loop(
+    T, X, x, d0, has_d, psig, dsig, fx, fy, cx, cy, huber, max_iterations, e_px, r_d, front, H, g
+):
+    """:func:`refine_pose`'s damped Gauss-Newton loop in compiled code (one Python call per
+    refinement, not several numpy calls per iteration). Left in ``e_px``/``front``: the
+    start's residuals, in ``H``/``g`` the normal equations at the solution; returns the pose
+    and the iterations run. (One call site of :func:`_refine_terms`: each would be compiled
+    in again.)"""
+    n = X.shape[0]
+    e_try = np.empty(n)
+    r_try = np.empty(n)
+    f_try = np.empty(n, np.bool_)
+    H_try = np.empty((6, 6))
+    g_try = np.empty(6)
+    R = np.empty((3, 3))
+    t = np.empty(3)
+    step = np.zeros(6)
+    T_try = T
+    current = np.inf
+    iterations = 0
+    lam = 1e-6
+    for it in range(max_iterations + 1):
+        for a in range(3):
+            for b in range(3):
+                R[a, b] = T_try[a, b]
+            t[a] = T_try[a, 3]
+        start = it == 0
+        new = _refine_terms(
+            R, t, X, x, d0, has_d, psig, dsig, fx, fy, cx, cy, huber, 0, 0.0,
+            e_px if start else e_try, r_d if start else r_try, front if start else f_try,
+            H_try, g_try,
+        )  # fmt: skip
+        if start or new <= current:
+            T, current = T_try, new
+            for a in range(6):
+                g[a] = g_try[a]
+                for b in range(6):
+                    H[a, b] = H_try[a, b]
+            lam = max(lam / 10.0, 1e-9) if not start else lam
+            big = 0.0
+            for a in range(6):
+                big = max(big, abs(step[a]))
+            if not start and big < 1e-7:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e4:
+                break
+        if it == max_iterations:
+            break
+        iterations = it + 1
+        # Levenberg-style damping keeps a step from a poor start from overshooting.
+        if not _solve_damped(H, lam, g, step):
+            break
+        T_try = compose_kernel(se3_exp_kernel(step), T)
+    return T, iterations
+
+
 def refine_pose(
     T_cam_from_ref: ArrayLike,
     points: ArrayLike,
@@ -402,28 +598,11 @@ def refine_pose(
             has_d, psig_c, dsig_c, fx, fy, cx, cy, huber, mode, chi, e_px, r_d, front, H, g,
         )  # fmt: skip
 
-    current = evaluate(T, 0, 0.0)
+    T, iterations = _refine_loop(
+        T, X0, x0, d0, has_d, psig_c, dsig_c, fx, fy, cx, cy, huber, int(max_iterations),
+        e_px, r_d, front, H, g,
+    )  # fmt: skip
     initial_rms = _rms_px(e_px, psig_c, front)
-    Hc, gc = H.copy(), g.copy()
-    iterations = 0
-    lam = 1e-6
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported after the loop
-        # Levenberg-style damping keeps a step from a poor start from overshooting.
-        try:
-            step = np.linalg.solve(Hc + lam * np.diag(np.diag(Hc) + 1e-9), -gc)
-        except np.linalg.LinAlgError:
-            break
-        T_new = se3_exp(step) @ T
-        new = evaluate(T_new, 0, 0.0)
-        if new <= current:
-            T, current, Hc, gc = T_new, new, H.copy(), g.copy()
-            lam = max(lam / 10.0, 1e-9)
-            if np.abs(step).max() < 1e-7:
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e4:
-                break
     # Covariance at the solution from the inliers' Jacobian (the Gauss-Newton Hessian).
     evaluate(T, 1, inlier_chi)
     inliers = front & (e_px < inlier_chi)

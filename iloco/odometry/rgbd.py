@@ -1073,7 +1073,7 @@ class RgbdOdometry:
         X_cur = prep.points[pairs[:, 0]]
 
         # Candidate 1: RANSAC Kabsch on the matches with depth in both frames.
-        candidates: list[tuple[str, FloatArray]] = []
+        candidates: list[tuple[str, FloatArray, FloatArray | None]] = []
         both = np.isfinite(z_cur)
         if both.sum() >= 6:
             a, b = cfg.ransac_threshold
@@ -1084,21 +1084,22 @@ class RgbdOdometry:
                 max_iterations=cfg.ransac_iterations,
             )
             if rigid is not None:
-                candidates.append(("rigid", invert_pose(rigid.T)))  # T_cur_from_kf
+                candidates.append(("rigid", invert_pose(rigid.T), None))  # T_cur_from_kf
         clock("ransac3d")
         # Candidate 2: PnP-RANSAC on all matches.
         pnp = pnp_ransac(
             X_kf, uv, K, threshold_px=cfg.pnp_threshold_px, max_iterations=cfg.pnp_iterations
         )
         if pnp is not None:
-            candidates.append(("pnp", pnp.T))
+            candidates.append(("pnp", pnp.T, pnp.errors))
         clock("pnp")
         if not candidates:
             return None, "no pose hypothesis"
         # Keep the hypothesis most matches agree with, judged alike for both.
         scored = []
-        for name, T_c in candidates:
-            err = reprojection_errors(T_c, X_kf, uv, K)
+        for name, T_c, known in candidates:
+            # (PnP's errors were computed alike, on the same matches.)
+            err = reprojection_errors(T_c, X_kf, uv, K) if known is None else known
             scored.append((int((err < cfg.pnp_threshold_px).sum()), name, T_c, err))
         scored.sort(key=lambda s: -s[0])
         n_best, method, T_c, err = scored[0]
