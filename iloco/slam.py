@@ -72,7 +72,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.backend.imu_params import EUROC_IN_FLIGHT, IPHONE, SIM_PHONE, ImuParams
+from iloco.backend.imu_params import (
+    EUROC_IN_FLIGHT,
+    IPHONE,
+    SIM_PHONE,
+    SIM_PHONE_RESIDUAL,
+    ImuParams,
+)
 from iloco.backend.live import ImuPropagator
 from iloco.backend.pose_graph import PoseGraph
 from iloco.backend.smoother import VisualInertialSmoother
@@ -99,6 +105,8 @@ def imu_params_for(name: str, metadata: dict) -> ImuParams:
     if name == "auto":
         source = str(metadata.get("source", "")).lower()
         name = "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
+    if name == "sim" and metadata.get("coremotion_rate_residual"):
+        return SIM_PHONE_RESIDUAL
     return {"sim": SIM_PHONE, "euroc": EUROC_IN_FLIGHT, "iphone": IPHONE}[name]
 
 

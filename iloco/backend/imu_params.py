@@ -20,7 +20,13 @@ accelerometer to 2e-3 and bends its rotations to explain it: from *exact* relati
 measured figures 0.0006.
 
 **Simulator** (``SIM_PHONE``): what :class:`iloco.sim.imu.ImuNoise` draws, twice EuRoC's; the
-simulation has no unmodelled effects, so the estimator may use exactly the truth.
+simulation has no unmodelled effects, so the estimator may use exactly the truth. With the
+session option ``gyro_residual`` (``SIM_PHONE_RESIDUAL``) its
+CoreMotion ``rotationRate`` keeps a residual of the bias, per axis a constant (sigma 5e-4 rad/s)
+and a Gauss-Markov process (sigma 1.2e-3 rad/s, 1 s), measured on a real recording (see
+:mod:`iloco.sim.imu`): ``corrected_gyro_bias_sigma`` is their sum in quadrature, 1.3e-3, and
+``corrected_gyro_bias_walk`` (the bias walk for the app's corrected rate only) the walk that the
+Gauss-Markov part is over short spans, ``sigma * sqrt(2 / tau)`` = 1.7e-3 rad/s^2/sqrt(Hz).
 
 **Real iPhone** (``IPHONE``): phones carry consumer MEMS parts of the Bosch BMI / TDK ICM
 class. Their datasheets give, in order of magnitude: gyro noise density 0.003-0.008 deg/s/sqrt(Hz)
@@ -84,6 +90,11 @@ class ImuParams:
     #: about zero. A still start's mean gyro is no better: of a corrected rate it measures only
     #: the white noise's mean (1 s of the simulator's: ~3e-4 rad/s, 1 deg of yaw a minute).
     corrected_gyro_bias_sigma: float = 0.05
+    #: Gyro white noise and bias walk for such a corrected rate (None: ``gyro_noise`` and
+    #: ``gyro_bias_walk``): what is left of the bias moves as the device's estimate does,
+    #: not as the part's own bias (``preintegration(gravity_removed=True)`` uses them).
+    corrected_gyro_noise: float | None = None
+    corrected_gyro_bias_walk: float | None = None
 
     def __post_init__(self) -> None:
         values = (
@@ -93,6 +104,9 @@ class ImuParams:
             self.accel_bias_walk,
             self.integration_sigma,
             self.corrected_gyro_bias_sigma,
+        )
+        values += tuple(
+            v for v in (self.corrected_gyro_noise, self.corrected_gyro_bias_walk) if v is not None
         )
         if not all(np.isfinite(v) and v > 0 for v in values):
             raise ValueError(f"IMU noise figures must be positive and finite, got {values}")
@@ -107,7 +121,20 @@ class ImuParams:
             self.accel_bias_walk * factor,
             self.integration_sigma,
             self.corrected_gyro_bias_sigma * factor,
+            None if self.corrected_gyro_noise is None else self.corrected_gyro_noise * factor,
+            None
+            if self.corrected_gyro_bias_walk is None
+            else self.corrected_gyro_bias_walk * factor,
         )
+
+    def gyro_figures(self, gravity_removed: bool = False) -> tuple[float, float]:
+        """(white noise, bias walk) of the gyro input: the corrected rate's with
+        ``gravity_removed`` (the app's input comes with CoreMotion's rotationRate)."""
+        if not gravity_removed:
+            return self.gyro_noise, self.gyro_bias_walk
+        noise = self.gyro_noise if self.corrected_gyro_noise is None else self.corrected_gyro_noise
+        walk = self.corrected_gyro_bias_walk
+        return noise, self.gyro_bias_walk if walk is None else walk
 
     def preintegration(self, gravity_removed: bool = False) -> gtsam.PreintegrationCombinedParams:
         """GTSAM's parameters, z-up world: real gravity for raw specific force, 0 without.
@@ -119,10 +146,11 @@ class ImuParams:
         g = 0.0 if gravity_removed else STANDARD_GRAVITY
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(g)
         eye = np.eye(3)
-        p.setGyroscopeCovariance(self.gyro_noise**2 * eye)
+        gyro_noise, gyro_walk = self.gyro_figures(gravity_removed)
+        p.setGyroscopeCovariance(gyro_noise**2 * eye)
         p.setAccelerometerCovariance(self.accel_noise**2 * eye)
         p.setIntegrationCovariance(self.integration_sigma**2 * eye)
-        p.setBiasOmegaCovariance(self.gyro_bias_walk**2 * eye)
+        p.setBiasOmegaCovariance(gyro_walk**2 * eye)
         p.setBiasAccCovariance(self.accel_bias_walk**2 * eye)
         return p
 
@@ -154,6 +182,23 @@ SIM_PHONE = ImuParams(
     accel_bias_walk=6.0e-3,
     # The simulated CoreMotion removes the bias exactly (``rotation_rate = raw - bias``).
     corrected_gyro_bias_sigma=1e-5,
+)
+
+#: The same phone in a session whose CoreMotion keeps the residual measured on a real phone
+#: (the simulator's ``gyro_residual``: a 5e-4 rad/s offset and a 1.2e-3 rad/s, 1 s
+#: Gauss-Markov part per axis).
+SIM_PHONE_RESIDUAL = ImuParams(
+    "simulated phone, CoreMotion residual",
+    gyro_noise=3.4e-4,
+    gyro_bias_walk=3.9e-5,
+    accel_noise=4.0e-3,
+    accel_bias_walk=6.0e-3,
+    corrected_gyro_bias_sigma=1.3e-3,
+    # Over a keyframe interval (<< 1 s) the Gauss-Markov part moves as a walk of
+    # sigma * sqrt(2 / tau) = 1.7e-3 rad/s^2/sqrt(Hz) (room-loop 60 s, app stamps: fused ATE
+    # 1.16 cm with it; 2.41 cm with the part's own 3.9e-5; 1.30 cm with 5e-3; 1.57 cm with it
+    # as white noise of 1.75e-3 rad/s/sqrt(Hz) instead).
+    corrected_gyro_bias_walk=1.7e-3,
 )
 
 #: A real iPhone: datasheet figures of its MEMS class, inflated (see the module docstring).

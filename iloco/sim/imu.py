@@ -26,9 +26,43 @@ chosen so that :func:`integrate_imu` reproduces the path exactly at every ``t_k`
 interval's gravity direction in g, ``J^-1 R_k^T g / 9.80665`` (unit norm to ~1e-6);
 ``user_accel_g = raw_accel_g - gravity_g`` exactly, so that the kinematic acceleration is
 ``a = -9.80665 user_accel_g`` and integrates (with ``gravity_removed``) as exactly as the raw
-values. ``raw_gyro`` carries bias and white noise; the fused ``rotation_rate`` has the bias
-removed (the white noise stays); ``user_accel_g`` keeps the accelerometer's bias and noise,
-as Apple's does.
+values. ``raw_gyro`` carries bias and white noise; ``user_accel_g`` keeps the accelerometer's
+bias and noise, as Apple's does.
+
+**CoreMotion's rotationRate** (``rotation_rate``) is ``raw_gyro - gyro_bias``: by default
+the bias is removed exactly (white noise stays). With :data:`COREMOTION_RESIDUAL` as the noise
+model (the session option ``gyro_residual``) it keeps a *residual*
+(:func:`coremotion_rate_residual`), per axis, drawn from the seed: a constant offset
+(``ImuNoise.corrected_rate_offset``, 5e-4 rad/s) and a first-order Gauss-Markov process
+(stationary sigma ``corrected_rate_sigma`` 1.2e-3 rad/s, correlation time
+``corrected_rate_tau`` 1 s). Its figures come from the ios_logger recording
+``iphone-arkit-imu-44s`` (42 s of hand motion, |w| 0.42 rad/s on average), rotationRate against
+ARKit's poses (60 Hz, per-interval mean rates, clock offset fitted: -2 ms):
+
+* CoreMotion's correction ``raw - rotationRate`` is one constant over the whole recording
+  ((-8.3, -1.5, 16.5) mrad/s, every 5 s mean within 0.3 mrad/s of it); the raw gyro's own
+  error against ARKit moves by 2-5 mrad/s in that time, so the corrected rate keeps an error.
+* The residual against ARKit, per 5 s window: 1.6-2.8 mrad/s rms per axis (1.1-2.0 with a
+  fitted scale factor and misalignment removed); over the whole run (0.5, 0.0, -1.3) mrad/s.
+  Its 1 s means decorrelate within a few seconds (autocorrelation 0.1-0.4 at 1 s, ~0 at 5-10 s);
+  Allan deviation ~2 mrad/s at 1 s, 0.7-1.2 at 2-5 s.
+* Integrating rotationRate alone, the rotation error over a window of T s (rms over start
+  times, deg): 0.24 / 0.43 / 0.86 / 1.00 / 0.99 / 1.24 / 1.14 at T = 1 / 2 / 5 / 10 / 20 / 30 /
+  40 s (0.21 / 0.36 / 0.70 / 0.82 / 0.85 / 1.13 / 1.11 with ARKit's 0.5 deg axis misalignment
+  fitted out; ``bench/bench_coremotion_residual.py``), tilt as large as yaw (ARKit anchors
+  its tilt on gravity, so the error is the rate's, not only ARKit's). The simulator's old white
+  noise alone gives 0.04 ... 0.12 deg; this model on ARKit's own motion 0.11 / 0.20 / 0.38 /
+  0.58 / 0.95 / 1.20 / 1.52 deg (12 draws), and the session's fused estimate tracks part of it
+  (its gyro bias vs the residual's 10 s mean: correlation 0.4-0.7, error 0.8-1.1 mrad/s).
+* A scale factor of -1.0 / -1.3 / -1.0 % per axis and 0.5 deg of axis misalignment against
+  ARKit's camera fit too; they are not separable from ARKit's own calibration in one
+  recording and are not simulated. The real error growth flattens after 10 s faster than any
+  stationary process does (ARKit's local jitter, or scale errors that cancel over back-and-forth
+  turns), so the model is a little pessimistic past 30 s and a little optimistic below 5 s.
+
+Not the default: the acceptance figures of the fusion were set on the exact correction, and
+with the residual the room-loop's fused ATE is 1.16 cm against the VO's 1.57 (0.90 without);
+``bench/bench_coremotion_residual.py`` measures the real recording.
 """
 
 from __future__ import annotations
@@ -64,6 +98,22 @@ class ImuNoise:
     accel_bias_walk: float = 6.0e-3  #: m/s^3/sqrt(Hz)
     gyro_bias_max: float = 0.02  #: rad/s, norm of the initial bias (drawn in [0.3, 1] x this)
     accel_bias_max: float = 0.1  #: m/s^2, likewise
+    #: CoreMotion's rotationRate residual (module docstring; 0: the bias removed exactly):
+    #: constant offset, rad/s per axis;
+    corrected_rate_offset: float = 0.0
+    #: its Gauss-Markov part, stationary sigma (rad/s per axis) and correlation time (s).
+    corrected_rate_sigma: float = 0.0
+    corrected_rate_tau: float = 1.0
+
+    @property
+    def corrected_rate_bias_sigma(self) -> float:
+        """Per-axis sigma of the residual at any instant (offset and Gauss-Markov), rad/s."""
+        return float(np.hypot(self.corrected_rate_offset, self.corrected_rate_sigma))
+
+
+#: The phone with CoreMotion's residual in its corrected rate, as measured on a real recording
+#: (module docstring).
+COREMOTION_RESIDUAL = ImuNoise(corrected_rate_offset=5e-4, corrected_rate_sigma=1.2e-3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,8 +122,10 @@ class ImuRecord:
 
     Sample arrays are (N, 3) in device axes; see the module docstring for their meaning.
     ``accel_bias`` is added to the specific force (m/s^2) before the conversion to g;
-    ``gyro_bias`` is added to the rate. Truth ``R_world_from_dev`` (N+1, 3, 3),
-    ``p_world_dev`` and ``v_world_dev`` (N+1, 3) are at :attr:`knots`.
+    ``gyro_bias`` is added to the rate; ``rotation_rate_residual`` is what CoreMotion's
+    ``rotation_rate`` keeps of it (``rotation_rate = raw_gyro - gyro_bias + residual``).
+    Truth ``R_world_from_dev`` (N+1, 3, 3), ``p_world_dev`` and ``v_world_dev`` (N+1, 3) are
+    at :attr:`knots`.
     """
 
     t: FloatArray
@@ -91,6 +143,7 @@ class ImuRecord:
     p_world_dev: FloatArray
     v_world_dev: FloatArray
     scheme: str = "rotating"
+    rotation_rate_residual: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -156,6 +209,32 @@ def _unit_vectors(rng: np.random.Generator, n: int) -> FloatArray:
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
+def coremotion_rate_residual(
+    dt: ArrayLike, offset: float, sigma: float, tau: float, rng: np.random.Generator
+) -> FloatArray:
+    """Error left in a bias-corrected rate, per interval (N, 3): offset + Gauss-Markov, rad/s.
+
+    ``offset`` is the sigma of a per-axis constant; the Gauss-Markov part starts stationary
+    (sigma ``sigma``) and is exact for any interval lengths ``dt`` (N,):
+    ``x_{k+1} = a_k x_k + sqrt(1 - a_k^2) sigma e_k``, ``a_k = exp(-dt_k / tau)``. The value
+    of interval k is the process at its start.
+    """
+    dt = np.asarray(dt, dtype=float)
+    if not (tau > 0 and sigma >= 0 and offset >= 0):
+        raise ValueError(f"need tau > 0, sigma >= 0, offset >= 0; got {tau}, {sigma}, {offset}")
+    n = dt.shape[0]
+    c = rng.standard_normal(3) * offset
+    e = rng.standard_normal((n, 3))
+    a = np.exp(-dt / tau)
+    b = np.sqrt(1.0 - a * a) * sigma
+    x = np.empty((n, 3))
+    if n:
+        x[0] = sigma * e[0]
+    for k in range(1, n):
+        x[k] = a[k - 1] * x[k - 1] + b[k - 1] * e[k]
+    return c + x
+
+
 def sample_times(
     t0: float, t1: float, rate: float = 100.0, jitter: float = 2e-4, seed: int = 0
 ) -> FloatArray:
@@ -216,6 +295,14 @@ def synthesize_imu(
     walk_a = rng.standard_normal((n, 3)) * (nm.accel_bias_walk * np.sqrt(dt))[:, None]
     white_g = rng.standard_normal((n, 3)) * (nm.gyro_noise / np.sqrt(dt))[:, None]
     white_a = rng.standard_normal((n, 3)) * (nm.accel_noise / np.sqrt(dt))[:, None]
+    # Its own stream, so that the raw draws are the same with the residual or without.
+    residual = coremotion_rate_residual(
+        dt,
+        nm.corrected_rate_offset,
+        nm.corrected_rate_sigma,
+        nm.corrected_rate_tau,
+        np.random.default_rng([int(seed), 0x434D52]),
+    )
     if noise:
         # The bias of interval k is the walk's value at its start.
         bg = bg0 + np.vstack([np.zeros(3), np.cumsum(walk_g, axis=0)[:-1]])
@@ -225,6 +312,7 @@ def synthesize_imu(
         ba = np.zeros((n, 3))
         white_g = np.zeros((n, 3))
         white_a = np.zeros((n, 3))
+        residual = np.zeros((n, 3))
     raw_gyro = w + bg + white_g
     raw_accel_g = -(f + ba + white_a) / STANDARD_GRAVITY
     return ImuRecord(
@@ -232,7 +320,7 @@ def synthesize_imu(
         t_end=float(knots[-1]),
         raw_accel_g=raw_accel_g,
         raw_gyro=raw_gyro,
-        rotation_rate=raw_gyro - bg,
+        rotation_rate=raw_gyro - bg + residual,
         gravity_g=grav,
         user_accel_g=raw_accel_g - grav,
         gyro_bias=bg,
@@ -243,6 +331,7 @@ def synthesize_imu(
         p_world_dev=p,
         v_world_dev=v,
         scheme=scheme,
+        rotation_rate_residual=residual,
     )
 
 

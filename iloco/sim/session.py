@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from iloco.recording import SessionWriter
-from iloco.sim.imu import app_stamps, frame_times, synthesize_imu
+from iloco.sim.imu import COREMOTION_RESIDUAL, app_stamps, frame_times, synthesize_imu
 from iloco.sim.motion import Motion, make_motion
 from iloco.sim.render import default_intrinsics, render_colour, render_depth
 from iloco.sim.scene import Scene, build_scene
@@ -53,6 +53,9 @@ class SimOptions:
     blur_samples: int = 4
     #: Session clock at the walk's t = 0, as a phone's seconds-since-boot would be.
     clock_origin: float = 100.0
+    #: CoreMotion's rotationRate keeps the residual of its bias measured on a real phone
+    #: (:data:`iloco.sim.imu.COREMOTION_RESIDUAL`) instead of an exact correction.
+    gyro_residual: bool = False
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -188,7 +191,16 @@ def write_session(
     """Simulate and record one session; returns its metadata (as written into the file)."""
     plan = plan_session(options)
     o = options
-    imu = synthesize_imu(plan.motion, 0.0, o.duration, rate=o.imu_rate, seed=o.seed)
+    noise = COREMOTION_RESIDUAL if o.gyro_residual else None
+    imu = synthesize_imu(
+        plan.motion, 0.0, o.duration, rate=o.imu_rate, seed=o.seed, noise_model=noise
+    )
+    if o.gyro_residual:
+        plan.metadata["coremotion_rate_residual"] = {
+            "offset_rad_s": noise.corrected_rate_offset,
+            "sigma_rad_s": noise.corrected_rate_sigma,
+            "tau_s": noise.corrected_rate_tau,
+        }
     frame_t = plan.frame_t
     origin = o.clock_origin
     if o.timing == "app":

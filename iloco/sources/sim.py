@@ -25,6 +25,19 @@ def cache_dir() -> Path:
     return Path(base) / "iloco"
 
 
+#: Options added after sessions were first cached, at the value that draws what was drawn
+#: before them: left out of the key at that value, so that those sessions stay valid.
+_LATER_OPTIONS = {"gyro_residual": False}
+
+
+def cache_key(sim: object) -> str:
+    """What names a cached session: every simulator option and the iloco version."""
+    options = {
+        k: v for k, v in asdict(sim).items() if k not in _LATER_OPTIONS or v != _LATER_OPTIONS[k]
+    }
+    return json.dumps({"version": __version__, **options}, sort_keys=True)
+
+
 def open_simulated(scenario: str, **options) -> SessionReader:
     """The session of ``scenario`` with simulator ``options`` (SimOptions fields)."""
     from iloco.sim.session import SimOptions, write_session
@@ -39,11 +52,13 @@ def open_simulated(scenario: str, **options) -> SessionReader:
     for key in ("seed", "start_variant", "blur_samples"):
         if key in options:
             options[key] = int(options[key])
+    if isinstance(options.get("gyro_residual"), str):  # from the command line
+        options["gyro_residual"] = options["gyro_residual"].lower() in ("1", "true", "yes")
     try:
         sim = SimOptions(scenario=scenario, **options)
     except (TypeError, ValueError) as err:
         raise SourceError(f"sim:{scenario}: {err}") from None
-    key = json.dumps({"version": __version__, **asdict(sim)}, sort_keys=True)
+    key = cache_key(sim)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     folder = cache_dir() / "sim"
     folder.mkdir(parents=True, exist_ok=True)

@@ -242,7 +242,10 @@ def test_noise_densities_on_a_stationary_segment():
     b0 = np.linalg.norm(rec.gyro_bias[0])
     assert 0.3 * nm.gyro_bias_max <= b0 <= nm.gyro_bias_max
     assert np.linalg.norm(rec.accel_bias[0]) <= nm.accel_bias_max
-    np.testing.assert_allclose(rec.rotation_rate, rec.raw_gyro - rec.gyro_bias)
+    # CoreMotion's rate keeps a residual of the bias (tests/sim/test_coremotion_residual.py).
+    np.testing.assert_allclose(
+        rec.rotation_rate, rec.raw_gyro - rec.gyro_bias + rec.rotation_rate_residual
+    )
     # 100 Hz with timer jitter on the stamps.
     steps = np.diff(rec.t)
     assert steps.mean() == pytest.approx(0.01, rel=1e-3) and 0 < steps.std() < 1e-3
