@@ -99,7 +99,12 @@ def so3_log_kernel(R):
 @jit_cached
 def se3_log_kernel(T):
     """Tangent ``(omega, v)`` of the 4x4 pose ``T`` (:func:`iloco.geometry.se3_log`)."""
-    w = so3_log_kernel(T[:3, :3])
+    # Element loops, not slices: a slice assignment alone cost ~4 s of numba compile.
+    R = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = T[i, j]
+    w = so3_log_kernel(R)
     theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     theta = np.sqrt(theta2)
     if theta < _SERIES_ANGLE:
@@ -110,8 +115,8 @@ def se3_log_kernel(T):
     Jinv = np.empty((3, 3))
     _skew_square_terms(w, -0.5, d, Jinv)
     out = np.empty(6)
-    out[:3] = w
     for i in range(3):
+        out[i] = w[i]
         out[3 + i] = Jinv[i, 0] * T[0, 3] + Jinv[i, 1] * T[1, 3] + Jinv[i, 2] * T[2, 3]
     return out
 
