@@ -3,27 +3,14 @@ again, with its keyframe, with more features, when the keyframe's view has moved
 
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import pytest
+from wall_views import K, wall_view
 
 from iloco.geometry import invert_pose
 from iloco.odometry import TrackingState
 from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, config_for_source, view_overlap
-from iloco.types import Intrinsics, RgbdFrame
-
-K = Intrinsics(500.0, 500.0, 319.5, 179.5, 640, 360)
-
-
-def _wall_view(tx: float) -> tuple[np.ndarray, np.ndarray]:
-    """A long textured wall 2 m ahead, seen from ``tx`` metres along it (x)."""
-    rng = np.random.default_rng(3)
-    tex = rng.integers(0, 256, (360 // 8, 4000 // 8), dtype=np.uint8)
-    tex = cv2.GaussianBlur(cv2.resize(tex, (4000, 360), interpolation=cv2.INTER_CUBIC), (3, 3), 0)
-    shift = K.fx * tx / 2.0  # pixels the picture moves for tx at 2 m
-    M = np.float32([[1, 0, -(shift + 200)], [0, 1, 0]])
-    grey = cv2.warpAffine(tex, M, (K.width, K.height), flags=cv2.INTER_LINEAR)
-    return np.repeat(grey[:, :, None], 3, axis=2), np.full((180, 320), 2.0, np.float32)
+from iloco.types import RgbdFrame
 
 
 def _config(**changes) -> RgbdVoConfig:
@@ -37,7 +24,7 @@ def _config(**changes) -> RgbdVoConfig:
 
 def _two_views(config: RgbdVoConfig, steps=(0.0, 1.8)):
     vo = RgbdOdometry(config, fallback=None)
-    return vo, [vo.process(RgbdFrame(i / 30, K, *_wall_view(tx))) for i, tx in enumerate(steps)]
+    return vo, [vo.process(RgbdFrame(i / 30, K, *wall_view(tx))) for i, tx in enumerate(steps)]
 
 
 @pytest.mark.parametrize("factor", [1.0, 3.0])
@@ -66,7 +53,7 @@ def test_a_retry_whose_keyframe_is_still_in_view_is_not_taken():
     assert "still in the picture" in est.info["reason"]
     kf = vo._kf
     assert kf is not None and kf.retry_failures == 1 and kf.dense is not None
-    again = vo.process(RgbdFrame(2 / 30, K, *_wall_view(1.8)))
+    again = vo.process(RgbdFrame(2 / 30, K, *wall_view(1.8)))
     assert again.state is TrackingState.LOST
     assert "dense retry" not in again.info["reason"]  # once per keyframe
     assert kf.retry_failures == 1

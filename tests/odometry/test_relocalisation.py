@@ -3,26 +3,13 @@ previous frame (or a recent keyframe) before it is declared lost, and becomes a 
 
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import pytest
+from wall_views import K, wall_view
 
 from iloco.odometry import TrackingState
 from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig
-from iloco.types import Intrinsics, RgbdFrame
-
-K = Intrinsics(500.0, 500.0, 319.5, 179.5, 640, 360)
-
-
-def _wall_view(tx: float) -> tuple[np.ndarray, np.ndarray]:
-    """A long textured wall 2 m ahead, seen from ``tx`` metres along it (x)."""
-    rng = np.random.default_rng(3)
-    tex = rng.integers(0, 256, (360 // 8, 4000 // 8), dtype=np.uint8)
-    tex = cv2.GaussianBlur(cv2.resize(tex, (4000, 360), interpolation=cv2.INTER_CUBIC), (3, 3), 0)
-    shift = K.fx * tx / 2.0  # pixels the picture moves for tx at 2 m
-    M = np.float32([[1, 0, -(shift + 200)], [0, 1, 0]])
-    grey = cv2.warpAffine(tex, M, (K.width, K.height), flags=cv2.INTER_LINEAR)
-    return np.repeat(grey[:, :, None], 3, axis=2), np.full((180, 320), 2.0, np.float32)
+from iloco.types import RgbdFrame
 
 
 @pytest.mark.parametrize("relocalise", [False, True])
@@ -40,7 +27,7 @@ def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(reloc
     vo = RgbdOdometry(config, fallback=None)
     estimates = []
     for i, tx in enumerate([0.0, 1.2, 2.4]):
-        rgb, depth = _wall_view(tx)
+        rgb, depth = wall_view(tx)
         estimates.append(vo.process(RgbdFrame(i / 30, K, rgb, depth)))
     assert estimates[1].state is TrackingState.OK and not estimates[1].keyframe
     last = estimates[2]
