@@ -47,7 +47,7 @@ trajectory in turns; too large only costs some of the IMU's smoothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -187,12 +187,9 @@ SIM_PHONE = ImuParams(
 #: The same phone in a session whose CoreMotion keeps the residual measured on a real phone
 #: (the simulator's ``gyro_residual``: a 5e-4 rad/s offset and a 1.2e-3 rad/s, 1 s
 #: Gauss-Markov part per axis).
-SIM_PHONE_RESIDUAL = ImuParams(
-    "simulated phone, CoreMotion residual",
-    gyro_noise=3.4e-4,
-    gyro_bias_walk=3.9e-5,
-    accel_noise=4.0e-3,
-    accel_bias_walk=6.0e-3,
+SIM_PHONE_RESIDUAL = replace(
+    SIM_PHONE,
+    name="simulated phone, CoreMotion residual",
     corrected_gyro_bias_sigma=1.3e-3,
     # Over a keyframe interval (<< 1 s) the Gauss-Markov part moves as a walk of
     # sigma * sqrt(2 / tau) = 1.7e-3 rad/s^2/sqrt(Hz) (room-loop 60 s, app stamps: fused ATE
