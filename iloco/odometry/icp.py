@@ -38,7 +38,12 @@ from numpy.typing import NDArray
 
 from iloco.geometry import invert_pose, project_to_so3, rotation_angle, se3_exp, se3_log
 from iloco.odometry.base import PoseEstimate, TrackingState
-from iloco.odometry.lie_kernels import compose_kernel, se3_exp_kernel, se3_log_kernel
+from iloco.odometry.lie_kernels import (
+    compose_kernel,
+    se3_exp_kernel,
+    se3_log_kernel,
+    solve_small_kernel,
+)
 from iloco.odometry.normals import (
     DEFAULT_CONFIDENCE_WEIGHTS,
     DepthPyramid,
@@ -254,35 +259,6 @@ def _condition_kernel(H, sum_w, scale_m, threshold, s, eigenvalues, vectors, goo
 
 
 @jit_cached
-def _solve_linear(A, r):
-    """``A^-1 r`` by Gaussian elimination with partial pivoting (small systems, in place on
-    copies: a loop compiles in a fraction of the time ``np.linalg.solve`` takes)."""
-    n = r.shape[0]
-    M = A.copy()
-    x = r.copy()
-    for c in range(n):
-        p = c
-        for i in range(c + 1, n):
-            if abs(M[i, c]) > abs(M[p, c]):
-                p = i
-        if p != c:
-            for j in range(n):
-                M[c, j], M[p, j] = M[p, j], M[c, j]
-            x[c], x[p] = x[p], x[c]
-        for i in range(c + 1, n):
-            f = M[i, c] / M[c, c]
-            for j in range(c, n):
-                M[i, j] -= f * M[c, j]
-            x[i] -= f * x[c]
-    for i in range(n - 1, -1, -1):
-        acc = x[i]
-        for j in range(i + 1, n):
-            acc -= M[i, j] * x[j]
-        x[i] = acc / M[i, i]
-    return x
-
-
-@jit_cached
 def _step_kernel(H, b, s, vectors, good, data_variance, has_prior, T_prior_inv, info, T):
     """Gauss-Newton step from the data in its observed directions, plus the prior.
 
@@ -332,7 +308,9 @@ def _step_kernel(H, b, s, vectors, good, data_variance, has_prior, T_prior_inv, 
                         A[p, q] += vectors[i, idx[p]] * Hs[i, j] * vectors[j, idx[q]]
             for i in range(6):
                 r[p] += vectors[i, idx[p]] * bs[i]
-        x = _solve_linear(A, r)
+        x = np.empty(m)
+        if not solve_small_kernel(A, r, x):
+            return step
         for i in range(6):
             acc = 0.0
             for p in range(m):
@@ -349,7 +327,9 @@ def _step_kernel(H, b, s, vectors, good, data_variance, has_prior, T_prior_inv, 
                 M[i, j] = Hs[i, j] + lij
                 acc += lij * e[j] / s[j]
             r[i] = acc
-        x = _solve_linear(M, r)
+        x = np.empty(6)
+        if not solve_small_kernel(M, r, x):
+            return step
         for i in range(6):
             step[i] = -s[i] * x[i]
     for i in range(6):

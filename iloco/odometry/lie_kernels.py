@@ -1,4 +1,5 @@
-"""SE(3) exponential and logarithm as numba kernels, for loops that run inside compiled code.
+"""SE(3) exponential, logarithm and product, and a small linear solve, as numba kernels for
+the Gauss-Newton loops that run inside compiled code (ICP's levels, the pose refinement).
 
 The same formulas as :mod:`iloco.geometry` (Rodrigues with Taylor terms near 0, the
 symmetric-part axis near pi, the same series thresholds), written out on scalars so that a
@@ -131,3 +132,36 @@ def compose_kernel(A, B):
         out[i, 3] += A[i, 3]
     out[3, 3] = 1.0
     return out
+
+
+@jit_cached
+def solve_small_kernel(A, r, x):
+    """``x = A^-1 r`` (n x n, small) by Gaussian elimination with partial pivoting, on copies;
+    False (``x`` undefined) when a pivot is zero or not finite. A loop compiles in a fraction
+    of the time ``np.linalg.solve`` takes."""
+    n = r.shape[0]
+    M = A.copy()
+    for i in range(n):
+        x[i] = r[i]
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(M[i, c]) > abs(M[p, c]):
+                p = i
+        if M[p, c] == 0.0 or not np.isfinite(M[p, c]):
+            return False
+        if p != c:
+            for j in range(c, n):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            x[c], x[p] = x[p], x[c]
+        for i in range(c + 1, n):
+            f = M[i, c] / M[c, c]
+            for j in range(c + 1, n):
+                M[i, j] -= f * M[c, j]
+            x[i] -= f * x[c]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for j in range(i + 1, n):
+            acc -= M[i, j] * x[j]
+        x[i] = acc / M[i, i]
+    return True

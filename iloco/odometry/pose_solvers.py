@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from iloco.geometry import invert_pose, se3_log, so3_log
-from iloco.odometry.lie_kernels import compose_kernel, se3_exp_kernel
+from iloco.odometry.lie_kernels import compose_kernel, se3_exp_kernel, solve_small_kernel
 from iloco.odometry.normals import jit_cached
 
 FloatArray = NDArray[np.float64]
@@ -455,34 +455,11 @@ def _refine_terms(
 
 @jit_cached
 def _solve_damped(H, lam, g, step):
-    """``step = -(H + lam diag(diag(H) + 1e-9))^-1 g`` (6x6) by Gaussian elimination with
-    partial pivoting; False when a pivot vanishes (the singular case)."""
-    A = np.empty((6, 7))
+    """``step = -(H + lam diag(diag(H) + 1e-9))^-1 g`` (6x6); False in the singular case."""
+    A = H.copy()
     for i in range(6):
-        for j in range(6):
-            A[i, j] = H[i, j]
         A[i, i] = H[i, i] + lam * (H[i, i] + 1e-9)
-        A[i, 6] = -g[i]
-    for c in range(6):
-        p = c
-        for r in range(c + 1, 6):
-            if abs(A[r, c]) > abs(A[p, c]):
-                p = r
-        if A[p, c] == 0.0 or not np.isfinite(A[p, c]):
-            return False
-        if p != c:
-            for j in range(c, 7):
-                A[c, j], A[p, j] = A[p, j], A[c, j]
-        for r in range(c + 1, 6):
-            f = A[r, c] / A[c, c]
-            for j in range(c + 1, 7):
-                A[r, j] -= f * A[c, j]
-    for i in range(5, -1, -1):
-        acc = A[i, 6]
-        for j in range(i + 1, 6):
-            acc -= A[i, j] * step[j]
-        step[i] = acc / A[i, i]
-    return True
+    return solve_small_kernel(A, -g, step)
 
 
 @jit_cached

@@ -11,6 +11,7 @@ from iloco.odometry.lie_kernels import (
     se3_exp_kernel,
     se3_log_kernel,
     so3_log_kernel,
+    solve_small_kernel,
 )
 
 # Rotation angles from the Taylor ranges (below 1e-5 and 1e-2) through the closed forms to
@@ -39,3 +40,15 @@ def test_compose_equals_the_matrix_product() -> None:
     A = se3_exp(np.array([0.3, -0.2, 0.9, 1.0, -2.0, 0.5]))
     B = se3_exp(np.array([-1.1, 0.4, 0.2, 0.3, 0.1, -0.7]))
     np.testing.assert_allclose(compose_kernel(A, B), A @ B, rtol=0, atol=1e-15)
+
+
+def test_small_solve_equals_numpy_and_reports_a_singular_system() -> None:
+    rng = np.random.default_rng(4)
+    for n in (1, 3, 6):
+        A = rng.normal(size=(n, n)) + n * np.eye(n)
+        r = rng.normal(size=n)
+        x = np.empty(n)
+        assert solve_small_kernel(A, r, x)
+        np.testing.assert_allclose(x, np.linalg.solve(A, r), rtol=1e-12, atol=1e-12)
+    singular = np.array([[1.0, 2.0], [2.0, 4.0]])
+    assert not solve_small_kernel(singular, np.ones(2), np.empty(2))
