@@ -28,6 +28,8 @@ def cache_dir() -> Path:
 #: Options added after sessions were first cached, at the value that draws what was drawn
 #: before them: left out of the key at that value, so that those sessions stay valid.
 _LATER_OPTIONS = {"gyro_residual": False}
+#: How a yes/no option may be written on the command line.
+_BOOLEAN_WORDS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
 
 
 def cache_key(sim: object) -> str:
@@ -53,7 +55,10 @@ def open_simulated(scenario: str, **options) -> SessionReader:
         if key in options:
             options[key] = int(options[key])
     if isinstance(options.get("gyro_residual"), str):  # from the command line
-        options["gyro_residual"] = options["gyro_residual"].lower() in ("1", "true", "yes")
+        word = options["gyro_residual"].strip().lower()
+        if word not in _BOOLEAN_WORDS:
+            raise SourceError(f"sim:{scenario}: gyro_residual must be true or false, not {word!r}")
+        options["gyro_residual"] = _BOOLEAN_WORDS[word]
     try:
         sim = SimOptions(scenario=scenario, **options)
     except (TypeError, ValueError) as err:

@@ -124,3 +124,11 @@ def test_a_session_with_the_residual_says_so_and_gets_its_imu_figures():
     meta = {"source": "simulator", "coremotion_rate_residual": {"sigma_rad_s": 1.2e-3}}
     assert imu_params_for("auto", meta) is SIM_PHONE_RESIDUAL
     assert imu_params_for("auto", {"source": "simulator"}) is SIM_PHONE
+
+
+def test_the_option_from_the_command_line_is_a_clear_yes_or_no():
+    from iloco.sources.base import SourceError
+    from iloco.sources.sim import open_simulated
+
+    with pytest.raises(SourceError, match="gyro_residual must be true or false"):
+        open_simulated("room-loop", duration=1.0, gyro_residual="maybe")
