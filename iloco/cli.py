@@ -451,8 +451,10 @@ def _keep_web_viewer() -> None:
 
 @app.command("compare")
 def compare_command(
-    source: str = typer.Argument(
-        ..., help="A recording, dataset folder, KIND:PATH or sim:SCENARIO (with a reference)."
+    sources: list[str] = typer.Argument(
+        ...,
+        help="One or more recordings, dataset folders, KIND:PATH or sim:SCENARIO (with a "
+        "reference); several are several runs of one Figure-6 table.",
     ),
     out: Path = typer.Option(Path("iloco-compare"), "--out", help="Folder for the outputs."),
     option: list[str] = typer.Option(
@@ -460,6 +462,11 @@ def compare_command(
     ),
     modes: str = typer.Option(
         "imu,vo,fused", "--modes", help="Comma-separated modes to run: imu, vo, icp, fused."
+    ),
+    seeds: str | None = typer.Option(
+        None,
+        "--seeds",
+        help="Comma-separated seeds of a simulated source (sim:SCENARIO): one run per seed.",
     ),
     config: Path | None = typer.Option(
         None, "--config", "-c", help="YAML overlay of the fused mode's settings."
@@ -469,21 +476,23 @@ def compare_command(
 
     Each mode's outputs (those of `iloco run`) go to OUT/MODE/. OUT/figure6.md and
     OUT/figure6.json hold the iLoco paper's Figure-6 table per mode (error at 10, 20, ...,
-    60 s, SE(3)-aligned on the first 2 s; one run per mode); OUT/compare.json each mode's
-    ATE RMSE, RPE drift and tracking states; OUT/trajectories.png every trajectory against
-    the reference, and the error over time.
+    60 s, SE(3)-aligned on the first 2 s) and, per time, the modes from the lowest error to
+    the highest; OUT/compare.json each mode's ATE RMSE, RPE drift and tracking states;
+    OUT/trajectories.png every trajectory against the reference, and the error over time.
+
+    With several runs (several sources, or `--seeds`), each run's comparison goes to
+    OUT/RUN/ and OUT/figure6.md the table as the paper defines it: mean ± SD over the runs.
 
     **Examples**
 
     - `iloco compare sim:room-loop -o duration=60 --out runs/compare`
+    - `iloco compare sim:room-loop -o duration=60 --seeds 0,1,2 --out runs/figure6`
     - `iloco compare session.mcap --modes vo,fused --out runs/vo-vs-fused`
     - `iloco compare ~/stray/2024-05-01 --modes imu,icp,fused -c slam.yaml`
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-    from rich.table import Table
 
-    from iloco.compare import compare_modes
-    from iloco.eval.table import drift_rich_table
+    from iloco.compare import compare_modes, compare_runs
     from iloco.run import FRONT_ENDS
     from iloco.sources import SourceError
     from iloco.sources.registry import open_source
@@ -492,18 +501,38 @@ def compare_command(
     bad = [m for m in mode_list if m not in FRONT_ENDS]
     if not mode_list or bad:
         _fail(f"--modes takes a comma-separated list of {', '.join(FRONT_ENDS)}, not {modes!r}")
+    seed_list: list[int | None] = [None]
+    if seeds is not None:
+        try:
+            seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+        except ValueError:
+            _fail(f"--seeds takes comma-separated integers, not {seeds!r}")
+        if not seed_list or len(set(seed_list)) != len(seed_list):
+            _fail(f"--seeds takes distinct comma-separated integers, not {seeds!r}")
+        not_sim = [s for s in sources if not s.startswith("sim:")]
+        if not_sim:
+            _fail(f"--seeds is for simulated sources (sim:SCENARIO), not {', '.join(not_sim)}")
     slam_config = _load_slam_config(config)
     options = _loader_options(option)
+    if seeds is not None and "seed" in options:
+        _fail("give the seeds with --seeds or -o seed=N, not both")
 
-    def open_it():
-        return open_source(source, **dict(options))
+    def opener(source: str, seed: int | None):
+        extra = {} if seed is None else {"seed": float(seed)}
+        return lambda: open_source(source, **{**options, **extra})
 
-    try:
-        first_source = open_it()
-    except SourceError as err:
-        _fail(str(err))
-    if first_source.reference() is None:
-        _fail(f"{first_source.name} has no reference trajectory to compare against")
+    runs = []
+    for k, source in enumerate(sources):
+        for seed in seed_list:
+            name = _run_name(source, k) + ("" if seed is None else f"-seed{seed}")
+            runs.append((name, opener(source, seed)))
+    for _, open_it in runs:
+        try:
+            first = open_it()
+        except SourceError as err:
+            _fail(str(err))
+        if first.reference() is None:
+            _fail(f"{first.name} has no reference trajectory to compare against")
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
@@ -511,20 +540,60 @@ def compare_command(
         TimeElapsedColumn(),
     )
     with Progress(*columns, console=console, transient=True) as progress:
-        tasks: dict[str, int] = {}
-        starts: dict[str, float] = {}
+        tasks: dict[tuple[str, str], int] = {}
+        starts: dict[tuple[str, str], float] = {}
 
-        def update(mode: str, t: float) -> None:
-            if mode not in tasks:
-                tasks[mode] = progress.add_task(f"{mode} on {first_source.name}", total=None, t="")
-                starts[mode] = t
-            progress.update(tasks[mode], t=f"{t - starts[mode]:.1f} s")
+        def update(run: str, mode: str, t: float) -> None:
+            key = (run, mode)
+            if key not in tasks:
+                tasks[key] = progress.add_task(f"{mode} on {run}", total=None, t="")
+                starts[key] = t
+            progress.update(tasks[key], t=f"{t - starts[key]:.1f} s")
 
         try:
-            result = compare_modes(open_it, mode_list, out, config=slam_config, progress=update)
+            if len(runs) == 1:
+                name, open_it = runs[0]
+                result = compare_modes(
+                    open_it,
+                    mode_list,
+                    out,
+                    config=slam_config,
+                    progress=lambda m, t: update(name, m, t),
+                )
+                per_run = {result.summary["source"]: result}
+            else:
+                multi = compare_runs(
+                    runs,
+                    mode_list,
+                    out,
+                    config=slam_config,
+                    progress=update,
+                )
+                per_run = multi.runs
         except (SourceError, ValueError) as err:
             _fail(str(err))
-    table = Table(title=f"{len(result.modes)} modes on {result.summary['source']}")
+    for result in per_run.values():
+        _print_comparison(result, None if len(runs) == 1 else result.out_dir)
+    if len(runs) > 1:
+        _print_figure6(multi.tables, f"over {len(runs)} runs")
+    files = "figure6.md, figure6.json, compare.json"
+    files += ", trajectories.png" if len(runs) == 1 else "; one folder per run"
+    console.print(f"outputs in {out}/ ({files})")
+
+
+def _run_name(source: str, index: int) -> str:
+    """A folder name for one compared source: its scenario or file name, made unique by
+    its position."""
+    stem = source.split(":", 1)[1] if source.startswith("sim:") else Path(source).stem
+    stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem) or "source"
+    return f"{index + 1}-{stem}"
+
+
+def _print_comparison(result, out_dir: Path | None) -> None:
+    from rich.table import Table
+
+    where = "" if out_dir is None else f" ({out_dir})"
+    table = Table(title=f"{len(result.modes)} modes on {result.summary['source']}{where}")
     table.add_column("mode")
     for name in ("ATE RMSE (m)", "ATE rot (deg)", "RPE drift (%)", "poses", "tracking"):
         table.add_column(name, justify="right" if name != "tracking" else "left")
@@ -540,9 +609,24 @@ def compare_command(
             ", ".join(f"{k} {v}" for k, v in s["tracking_states"].items()),
         )
     console.print(table)
-    for mode, drift_table in result.tables.items():
-        console.print(drift_rich_table(drift_table, title=f"Figure 6, {mode}"))
-    console.print(f"outputs in {out}/ (figure6.md, figure6.json, compare.json, trajectories.png)")
+    if out_dir is None:
+        _print_figure6(result.tables, "")
+
+
+def _print_figure6(tables: dict, label: str) -> None:
+    from iloco.compare import error_order
+    from iloco.eval.table import drift_rich_table
+
+    suffix = f" {label}" if label else ""
+    for mode, drift_table in tables.items():
+        console.print(drift_rich_table(drift_table, title=f"Figure 6, {mode}{suffix}"))
+    if len(tables) > 1:
+        for o in error_order(tables):
+            if o["translation"]:
+                console.print(
+                    f"{o['time']:g} s: translation {' < '.join(o['translation'])}; "
+                    f"yaw {' < '.join(o['yaw'])}"
+                )
 
 
 config_app = typer.Typer(help="The fused pipeline's settings.", no_args_is_help=True)

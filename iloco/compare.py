@@ -9,6 +9,13 @@ Each mode runs with :func:`iloco.run.run_source` into ``DIR/<mode>/`` (every fil
 - ``compare.json``: per mode, ATE RMSE, RPE drift % and the tracking states;
 - ``trajectories.png``: a top view of the reference and every mode's SE(3)-aligned
   trajectory, and each mode's translation error over time.
+
+**Several runs** (:func:`compare_runs`: several sources, or one simulated scenario over
+several seeds) are what the Figure-6 table is defined over: each run is compared as above in
+``DIR/<run>/``, and ``DIR/figure6.md`` / ``figure6.json`` hold the mean ± SD over the runs
+per mode, ``DIR/compare.json`` each run's summary and the ATE's mean ± SD per mode. Both
+tables' JSON also says, per time and column, the modes from the lowest error to the highest
+(``order``): whether the fusion is lowest and the IMU alone highest, at a glance.
 """
 
 from __future__ import annotations
@@ -34,6 +41,17 @@ class CompareResult:
     runs: dict[str, RunResult]
     tables: dict[str, DriftTable]
     summary: dict  # the content of compare.json
+
+
+@dataclass
+class MultiCompareResult:
+    """Several runs' comparisons and the Figure-6 tables over all of them."""
+
+    out_dir: Path
+    modes: list[str]
+    runs: dict[str, CompareResult]  # by run name
+    tables: dict[str, DriftTable]  # per mode, over the runs
+    summary: dict  # the content of DIR/compare.json
 
 
 def compare_modes(
@@ -90,15 +108,91 @@ def compare_modes(
         "modes": {mode: _mode_summary(r) for mode, r in runs.items()},
     }
     (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    figure6 = {
-        "source": src.name,
-        "times": [float(t) for t in times],
-        "modes": {mode: table.as_dict() for mode, table in tables.items()},
-    }
-    (out / "figure6.json").write_text(json.dumps(figure6, indent=2) + "\n")
-    (out / "figure6.md").write_text(figure6_markdown(src.name, tables))
+    _write_figure6(out, src.name, times, tables)
     plot_comparison(runs, out / "trajectories.png", up=up)
     return CompareResult(out, modes, runs, tables, summary)
+
+
+def compare_runs(
+    sources: Sequence[tuple[str, Callable[[], Source]]],
+    modes: Sequence[str] = DEFAULT_MODES,
+    out_dir: str | Path = "iloco-compare",
+    config=None,
+    progress: Callable[[str, str, float], None] | None = None,
+    times: Sequence[float] = DEFAULT_TIMES,
+) -> MultiCompareResult:
+    """:func:`compare_modes` on every ``(run name, opener)`` into ``out_dir/<name>/``, then
+    the Figure-6 table per mode over all the runs (``progress(run, mode, t)`` per event)."""
+    if not sources:
+        raise ValueError("no run to compare")
+    names = [name for name, _ in sources]
+    if len(set(names)) != len(names) or any(not n or "/" in n for n in names):
+        raise ValueError(f"run names must be distinct folder names, got {names}")
+    out = Path(out_dir)
+    results: dict[str, CompareResult] = {}
+    for name, opener in sources:
+        update = None if progress is None else (lambda m, t, n=name: progress(n, m, t))
+        results[name] = compare_modes(opener, modes, out / name, config, update, times)
+    per_run = list(results.values())
+    first = per_run[0]
+    up = first.summary["up"]
+    tables = {
+        mode: drift_table(
+            [(r.runs[mode].evaluation.reference, r.runs[mode].trajectory) for r in per_run],
+            times,
+            up=up,
+            max_diff=first.runs[mode].evaluation.max_diff,
+            names=names,
+        )
+        for mode in first.modes
+    }
+    ate = {}
+    for mode in first.modes:
+        values = [r.summary["modes"][mode]["ate_rmse_m"] for r in results.values()]
+        ate[mode] = {
+            "mean": float(np.mean(values)),
+            "sd": float(np.std(values, ddof=1)) if len(values) > 1 else 0.0,
+            "runs": dict(zip(names, values, strict=True)),
+        }
+    title = ", ".join(names)
+    summary = {
+        "runs": {name: r.summary for name, r in results.items()},
+        "up": list(up),
+        "ate_rmse_m": ate,
+    }
+    (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    _write_figure6(out, title, times, tables)
+    return MultiCompareResult(out, first.modes, results, tables, summary)
+
+
+def error_order(tables: dict[str, DriftTable]) -> list[dict]:
+    """Per time: the modes from the lowest mean error to the highest, in translation and in
+    yaw (modes without a value at that time left out)."""
+    first = next(iter(tables.values()))
+    order = []
+    for k, row in enumerate(first.rows):
+        cells = {mode: t.rows[k] for mode, t in tables.items() if t.rows[k].runs > 0}
+        order.append(
+            {
+                "time": row.time,
+                "translation": sorted(cells, key=lambda m: cells[m].translation_mean),
+                "yaw": sorted(cells, key=lambda m: cells[m].yaw_mean_deg),
+            }
+        )
+    return order
+
+
+def _write_figure6(
+    out: Path, title: str, times: Sequence[float], tables: dict[str, DriftTable]
+) -> None:
+    figure6 = {
+        "source": title,
+        "times": [float(t) for t in times],
+        "modes": {mode: table.as_dict() for mode, table in tables.items()},
+        "order": error_order(tables),
+    }
+    (out / "figure6.json").write_text(json.dumps(figure6, indent=2) + "\n")
+    (out / "figure6.md").write_text(figure6_markdown(title, tables))
 
 
 def _mode_summary(result: RunResult) -> dict:
@@ -126,18 +220,34 @@ def _finite(value: float | None) -> float | None:
 
 
 def figure6_markdown(source_name: str, tables: dict[str, DriftTable]) -> str:
-    """One section per mode: the Figure-6 table (mean ± SD over runs, here one per mode)."""
+    """One section per mode: the Figure-6 table (mean ± SD over runs), then per time the
+    modes from the lowest error to the highest."""
     first = next(iter(tables.values()))
+    runs = len(first.run_names)
+    over = "one run per mode, so the SD is 0" if runs == 1 else f"{runs} runs per mode"
     lines = [
         f"## Figure 6: error over time on {source_name}",
         "",
         f"Each mode's trajectory is SE(3)-aligned to the reference on its first "
-        f"{first.align_seconds:g} s; errors are mean ± SD over runs (one run per mode, so the "
-        "SD is 0); rows past the end of the session are empty.",
+        f"{first.align_seconds:g} s; errors are mean ± SD over runs ({over}); rows past the "
+        "end of the session are empty.",
         "",
     ]
     for mode, table in tables.items():
         lines.append(table.to_markdown(title=mode))
+    order = [o for o in error_order(tables) if o["translation"]]
+    if len(tables) > 1 and order:
+        lines += [
+            "### lowest to highest error",
+            "",
+            "| time (s) | translation | yaw |",
+            "|---:|---|---|",
+        ]
+        lines += [
+            f"| {o['time']:g} | {' < '.join(o['translation'])} | {' < '.join(o['yaw'])} |"
+            for o in order
+        ]
+        lines.append("")
     return "\n".join(lines)
 
 

@@ -177,6 +177,11 @@ def load_folder(path: str | Path) -> ReportInput:
             notes.append(f"compare.json names {', '.join(missing)} but no run folder of theirs")
     else:
         names = sorted(p.name for p in path.iterdir() if p.is_dir() and is_run_folder(p))
+    if not names and compare and isinstance(compare.get("runs"), dict):
+        raise NotARunFolder(
+            f"{path} is a comparison over several runs (figure6.md holds their table): "
+            f"report one run's folder, e.g. {path / next(iter(compare['runs']), '')}"
+        )
     if not names:
         raise NotARunFolder(
             f"{path} is not a run folder: it has no run.json or trajectory.tum, and no "

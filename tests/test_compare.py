@@ -86,3 +86,66 @@ def test_compare_rejects_unknown_mode(tmp_path):
     )
     assert result.exit_code == 2
     assert "--modes" in result.output
+
+
+@pytest.fixture(scope="module")
+def compared_runs(simulated, tmp_path_factory):
+    """Two runs (seeds 0 and 1 of one session), imu and vo: one Figure-6 table over both."""
+    paths = [simulated("room-loop", **SESSION), simulated("room-loop", seed=1, **SESSION)]
+    out = tmp_path_factory.mktemp("compare-runs")
+    args = ["compare", *map(str, paths), "--modes", "imu,vo", "--out", str(out)]
+    result = runner.invoke(app, args, terminal_width=150)
+    assert result.exit_code == 0, result.output
+    return paths, out, result.output
+
+
+def test_figure6_over_runs_is_the_mean_and_sd_of_each_runs_row(compared_runs):
+    paths, out, output = compared_runs
+    names = [f"{k + 1}-{p.stem}" for k, p in enumerate(paths)]
+    figure6 = json.loads((out / "figure6.json").read_text())
+    per_run = [json.loads((out / n / "figure6.json").read_text())["modes"] for n in names]
+    for mode in ("imu", "vo"):
+        table = figure6["modes"][mode]
+        assert table["runs"] == names
+        row = table["rows"][0]  # 10 s
+        values = [r[mode]["rows"][0] for r in per_run]
+        trans = [v["translation_mean"] for v in values]
+        yaw = [v["yaw_mean_deg"] for v in values]
+        assert row["runs"] == 2
+        assert row["translation_mean"] == pytest.approx(np.mean(trans), rel=1e-12)
+        assert row["translation_sd"] == pytest.approx(np.std(trans, ddof=1), rel=1e-12)
+        assert row["yaw_mean_deg"] == pytest.approx(np.mean(yaw), rel=1e-12)
+        assert row["yaw_sd_deg"] == pytest.approx(np.std(yaw, ddof=1), rel=1e-12)
+        assert row["translation_sd"] > 0  # two seeds do not drift alike
+        assert all(r["runs"] == 0 for r in table["rows"][1:])
+    order = figure6["order"]
+    assert order[0]["time"] == 10.0 and order[0]["translation"] == ["vo", "imu"]
+    assert order[1]["translation"] == [] and order[1]["yaw"] == []
+    assert "| 10 | vo < imu |" in (out / "figure6.md").read_text()
+    summary = json.loads((out / "compare.json").read_text())
+    for mode in ("imu", "vo"):
+        runs = [summary["runs"][n]["modes"][mode]["ate_rmse_m"] for n in names]
+        assert summary["ate_rmse_m"][mode]["mean"] == pytest.approx(np.mean(runs))
+        assert summary["ate_rmse_m"][mode]["runs"] == dict(zip(names, runs, strict=True))
+    assert "Figure 6, vo over 2 runs" in output
+
+
+def test_compare_seeds_only_for_simulated_sources(simulated, tmp_path):
+    path = simulated("room-loop", **SESSION)
+    result = runner.invoke(app, ["compare", str(path), "--seeds", "0,1", "--out", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "--seeds is for simulated sources" in result.output
+    result = runner.invoke(
+        app, ["compare", "sim:room-loop", "--seeds", "0,x", "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 2 and "integers" in result.output
+
+
+def test_report_of_a_several_run_comparison_names_a_run_folder(compared_runs):
+    from iloco.report import NotARunFolder, load_folder
+
+    paths, out, _ = compared_runs
+    with pytest.raises(NotARunFolder, match="several runs") as err:
+        load_folder(out)
+    assert str(out / f"1-{paths[0].stem}") in str(err.value)
+    assert load_folder(out / f"1-{paths[0].stem}").kind == "compare"
