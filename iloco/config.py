@@ -105,6 +105,10 @@ class SmootherConfig(_Model):
     #: (correlation 0.96 claimed and measured). The ICP floors made it 6x too cautious and cut
     #: that correlation to ~0.4, so the gyro's exact rotations could no longer correct the
     #: lateral translation (3.0 -> 0.5 mm per keyframe given the rotation).
+    #: A VO keyframe's measurements against the keyframes before its reference (the VO's
+    #: ``keyframe_anchors``, which its own world pose is fused from) as factors of their own,
+    #: so that the smoother's keyframes are not a bare chain where the VO's are not.
+    vo_anchors: bool = True
     vo_min_sigma_rotation: float = 1e-4
     vo_min_sigma_translation: float = 1e-4
     #: Scale on the front end's covariance.

@@ -155,6 +155,7 @@ class _Stats:
     relative_direct: int = 0
     relative_composed: int = 0
     imu_only: int = 0
+    anchors: int = 0
     per_frame: list = field(default_factory=list)
     imu_ms: deque = field(default_factory=lambda: deque(maxlen=IMU_TIMES_KEPT))
     imu_ms_max: float = 0.0
@@ -439,6 +440,7 @@ class Slam:
                 "direct": self.stats.relative_direct,
                 "composed": self.stats.relative_composed,
                 "imu_only": self.stats.imu_only,
+                "anchors": self.stats.anchors,
             },
             "pose_graph_loops": self.graph.num_loops,
         }
@@ -806,18 +808,18 @@ class Slam:
         state_value = "fused"
         state = None
         if is_kf:
-            relative, ref_t = None, None
-            ref_idx = None if est.ref_t is None else self._kf_by_stamp.get(est.ref_t)
-            lag = self.config.smoother.lag_s
+            relative, ref_t, more = None, None, []
             if tracked and est.T_ref_from_cam is not None and est.covariance is not None:
-                if (
-                    ref_idx is not None
-                    and ref_idx in sm.window()
-                    and t - self._keyframes_by_index(ref_idx).t < lag - 0.2
-                ):
+                ref_t = self._smoother_keyframe_time(est.ref_t, t)
+                if ref_t is not None:
                     relative = (est.T_ref_from_cam, self._floored(est.covariance))
-                    ref_t = self._keyframes_by_index(ref_idx).t
                     self.stats.relative_direct += 1
+                    if self.config.smoother.vo_anchors:
+                        for a in est.anchors:
+                            a_t = self._smoother_keyframe_time(a.ref_t, t)
+                            if a_t is not None and a_t != ref_t:
+                                more.append((a_t, a.T_ref_from_cam, self._floored(a.covariance)))
+                    self.stats.anchors += len(more)
                 else:
                     T_rel = invert_pose(last.T_fe_world_cam) @ est.T_world_from_cam
                     cov = self._floored(est.covariance)
@@ -828,7 +830,7 @@ class Slam:
             else:
                 self.stats.imu_only += 1
             try:
-                state = sm.add_keyframe(t, relative, ref_t)
+                state = sm.add_keyframe(t, relative, ref_t, more)
             except ValueError:  # no IMU up to this frame (the stream stopped): not a keyframe
                 state = None
                 is_kf = False
@@ -860,6 +862,15 @@ class Slam:
         if not replay:
             self._online.append((t, T_world_cam, "fused"))
         return out
+
+    def _smoother_keyframe_time(self, stamp: float | None, t: float) -> float | None:
+        """The time of the smoother keyframe made from the front end's frame ``stamp``, if it
+        is still in the window and stays there through this update (None otherwise)."""
+        index = None if stamp is None else self._kf_by_stamp.get(stamp)
+        if index is None or index not in self.smoother.window():
+            return None
+        kf_t = self._keyframes_by_index(index).t
+        return kf_t if t - kf_t < self.config.smoother.lag_s - 0.2 else None
 
     def _keyframes_by_index(self, index: int) -> _Keyframe:
         # Keyframe indices are consecutive from 0.

@@ -172,3 +172,11 @@ def test_euroc_static_start_drifts_under_5_mm(shared_data):
     up = final.poses[0, :3, :3] @ slam._T_cam_from_dev[:3, :3]  # world from device
     f = np.mean([s.accel for s in list(source.imu_samples())[:200]], axis=0)
     assert np.rad2deg(np.arccos((up @ f)[2] / np.linalg.norm(f))) < 2.0  # gravity is down
+
+
+def test_vo_keyframe_anchors_become_factors(room_loop_app):
+    """The VO's keyframes are fused from two measurements (its ``keyframe_anchors``); the
+    smoother gets both, not the chain alone."""
+    _, slam, _ = room_loop_app
+    factors = slam.summary()["relative_factors"]
+    assert 5 <= factors["anchors"] <= factors["direct"], factors

@@ -20,6 +20,7 @@ covariance with the adjoint of ``T_dev_from_cam`` (GTSAM's right perturbations, 
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -259,12 +260,15 @@ class VisualInertialSmoother:
         t: float,
         relative: tuple[ArrayLike, ArrayLike] | None = None,
         ref_t: float | None = None,
+        more: Sequence[tuple[float, ArrayLike, ArrayLike]] = (),
     ) -> KeyframeState:
         """A new keyframe at ``t``: IMU since the last one, plus a relative pose if measured.
 
         ``relative`` = ``(T_refcam_from_cam, covariance)`` from the previous keyframe, or
         from the keyframe at ``ref_t`` when given (it must still be in the window); None adds
-        the IMU alone.
+        the IMU alone. ``more``: further measurements ``(ref_t, T_refcam_from_cam,
+        covariance)`` of this keyframe from other keyframes in the window (a front end's
+        keyframe anchors), each its own robust factor.
         """
         if not self.initialised or self._pim is None:
             raise RuntimeError("initialise the smoother first")
@@ -274,6 +278,7 @@ class VisualInertialSmoother:
         if t <= t_prev + TIME_TOLERANCE:
             raise ValueError(f"keyframe at {t} is not after the previous one ({t_prev})")
         ref = i - 1 if relative is None or ref_t is None else self._index_at(ref_t, t)
+        extra = [(self._index_at(rt, t), T, cov) for rt, T, cov in more]
         if self._cursor is not None and self._cursor > t + TIME_TOLERANCE:
             raise ValueError(
                 f"keyframe at {t} is older than the IMU already integrated (to {self._cursor}): "
@@ -292,12 +297,14 @@ class VisualInertialSmoother:
             gtsam.CombinedImuFactor(X(i - 1), V(i - 1), X(i), V(i), B(i - 1), B(i), self._pim)
         )
         if relative is not None:
-            T_rel, cov = relative
-            Z_cam = gtsam.Pose3(np.asarray(T_rel, dtype=float))
-            Z_dev = self._T_dev_from_cam.compose(Z_cam).compose(self._T_dev_from_cam.inverse())
-            cov_dev = self._adjoint @ np.asarray(cov, dtype=float) @ self._adjoint.T
+            Z_dev, cov_dev = self._to_device(*relative)
             graph.add(
                 gtsam.BetweenFactorPose3(X(ref), X(i), Z_dev, robust_noise(cov_dev, self.kernel))
+            )
+        for k, T_k, cov_k in extra:
+            Z_k, cov_k_dev = self._to_device(T_k, cov_k)
+            graph.add(
+                gtsam.BetweenFactorPose3(X(k), X(i), Z_k, robust_noise(cov_k_dev, self.kernel))
             )
 
         nav = self._pim.predict(self._nav(prev), self._bias(prev))
@@ -323,6 +330,12 @@ class VisualInertialSmoother:
         self._update(graph, values, i)
         self._pim.resetIntegrationAndSetBias(self._bias(self._latest))
         return self._latest
+
+    def _to_device(self, T_rel: ArrayLike, cov: ArrayLike) -> tuple[gtsam.Pose3, FloatArray]:
+        """A camera-frame relative pose and its covariance in the device (IMU) frame."""
+        Z_cam = gtsam.Pose3(np.asarray(T_rel, dtype=float))
+        Z_dev = self._T_dev_from_cam.compose(Z_cam).compose(self._T_dev_from_cam.inverse())
+        return Z_dev, self._adjoint @ np.asarray(cov, dtype=float) @ self._adjoint.T
 
     def _rotation_agrees(self, predicted: gtsam.Pose3, measured: gtsam.Pose3, cov_dev) -> bool:
         """Whether a measured pose's rotation is within ``ROTATION_GATE`` of the IMU's

@@ -38,6 +38,9 @@ class PoseEstimate:
     ``T_ref_from_cam`` / ``ref_t``: the measured motion from the reference frame (the keyframe
     or previous frame it tracked against, at time ``ref_t``) to this one, and its 6x6
     ``covariance`` in GTSAM's tangent order ``(omega, v)`` (None when not measured).
+    ``anchors``: a new keyframe's further measurements, against keyframes before its
+    reference (the VO's ``keyframe_anchors``), that its world pose was fused from: a back end
+    that takes only ``T_ref_from_cam`` has a chain of keyframes where the front end had more.
     """
 
     t: float
@@ -50,6 +53,17 @@ class PoseEstimate:
     keyframe: bool = False
     #: Free-form diagnostics (method used, iterations, residuals, why tracking was lost).
     info: dict = field(default_factory=dict)
+    anchors: tuple[Measurement, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """A measured motion ``T_ref_from_cam`` from the frame at ``ref_t``, with its 6x6
+    ``covariance`` (GTSAM's ``(omega, v)``)."""
+
+    ref_t: float
+    T_ref_from_cam: NDArray[np.float64]
+    covariance: NDArray[np.float64]
 
 
 @runtime_checkable

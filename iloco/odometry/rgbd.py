@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.geometry import invert_pose, se3_exp, se3_log, so3_exp
-from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.odometry.base import Measurement, Odometry, PoseEstimate, TrackingState
 from iloco.odometry.features import (
     Features,
     LshIndex,
@@ -564,6 +564,7 @@ class RgbdOdometry:
         self._T0 = np.eye(4) if initial_pose is None else np.asarray(initial_pose, float)
         self._kf: _Keyframe | None = None
         self._anchors: list[_Keyframe] = []  # the keyframes before the current one
+        self._kf_anchors: tuple[Measurement, ...] = ()  # the newest keyframe's, fused
         self._times: list[float] = []
         self._poses: list[FloatArray] = []
         self._last_t: float | None = None
@@ -694,9 +695,12 @@ class RgbdOdometry:
         mostly lateral translation traded for rotation, which sparse depth barely tells
         apart). Measured against the keyframes before as well, the errors of the keyframes
         it hangs from average. Only visual tracks are anchored (a fallback pose stays).
+        The anchors' measurements that were fused are kept (``_kf_anchors``) for the
+        keyframe's estimate: a back end needs them as much as this pose did.
         """
         cfg = self.config
         old = self._kf
+        self._kf_anchors = ()
         if (
             cfg.keyframe_anchors <= 0
             or track is None
@@ -710,6 +714,7 @@ class RgbdOdometry:
         spent: dict[str, float] = {}
         clock = _Clock(spent)
         candidates = [(T_world, track.covariance)]
+        measurements = []
         for kf in self._anchors[-cfg.keyframe_anchors :]:
             T_kf_from_pred = invert_pose(kf.T_world_from_kf) @ T_world
             vision, _ = self._track_visual(prep, kf, T_kf_from_pred, True)
@@ -721,7 +726,10 @@ class RgbdOdometry:
             if measured.covariance is not None:
                 T_anchored = kf.T_world_from_kf @ measured.T_kf_from_cur
                 candidates.append((T_anchored, measured.covariance))
-        T_new, _ = fuse_poses(T_world, candidates, cfg.anchor_chi2)
+                scaled = measured.covariance * cfg.covariance_scale
+                measurements.append(Measurement(kf.t, measured.T_kf_from_cur.copy(), scaled))
+        T_new, used = fuse_poses(T_world, candidates, cfg.anchor_chi2)
+        self._kf_anchors = tuple(m for m, u in zip(measurements, used[1:], strict=True) if u)
         clock("anchor")
         # The anchors' stages are counted apart, not as tracking's.
         self.timings.clear()
@@ -935,7 +943,10 @@ class RgbdOdometry:
             self._kf = self._make_keyframe(prep, T_world, track)
             # The keyframe's pose may have been refined from the keyframes before it.
             estimate = replace(
-                estimate, keyframe=True, T_world_from_cam=self._kf.T_world_from_kf.copy()
+                estimate,
+                keyframe=True,
+                T_world_from_cam=self._kf.T_world_from_kf.copy(),
+                anchors=self._kf_anchors,
             )
         self._remember_previous(prep, estimate.T_world_from_cam)
         clock("keyframe")

@@ -234,3 +234,38 @@ def test_reference_keyframe_by_time_and_errors() -> None:
         sm.add_keyframe(rec.knots[24], (rel, pose_covariance(1e-3, 1e-3)), ref_t=123.0)
     with pytest.raises(ValueError):
         sm.add_keyframe(rec.knots[20])
+
+
+def _chain_with_anchors(with_anchors: bool) -> float:
+    """Keyframes at 10 Hz whose chain measurements each carry the same small error, and
+    exact measurements from two keyframes back; the IMU (noisy, weakly trusted) barely
+    constrains them. Returns the last keyframe's position error (m)."""
+    motion, rec = _walk(6.0, True)
+    samples = to_imu_samples(rec, "raw")
+    knots = rec.knots
+    T_wd = np.tile(np.eye(4), (knots.shape[0], 1, 1))
+    T_wd[:, :3, :3], T_wd[:, :3, 3] = rec.R_world_from_dev, rec.p_world_dev
+    sm = VisualInertialSmoother(SIM_PHONE.scaled(100.0), lag=3.0)
+    sm.initialise(knots[0], T_wd[0], rec.v_world_dev[0])
+    kf = np.arange(0, len(rec) + 1, EVERY)
+    step_error = se3_exp([0.0, 0.0, 0.002, 0.004, 0.0, 0.0])  # 0.1 deg and 4 mm a step
+    cov = pose_covariance(3e-3, 5e-3)
+    j = 0
+    for k in range(1, len(kf)):
+        while j < kf[k]:
+            sm.add_imu(samples[j])
+            j += 1
+        chain = invert_pose(T_wd[kf[k - 1]]) @ T_wd[kf[k]] @ step_error
+        more = []
+        if with_anchors and k >= 2:
+            more = [(knots[kf[k - 2]], invert_pose(T_wd[kf[k - 2]]) @ T_wd[kf[k]], cov)]
+        state = sm.add_keyframe(knots[kf[k]], (chain, cov), ref_t=knots[kf[k - 1]], more=more)
+    return float(np.linalg.norm(state.T_world_from_dev[:3, 3] - T_wd[kf[-1]][:3, 3]))
+
+
+def test_anchor_measurements_hold_a_biased_chain() -> None:
+    """A keyframe measured from an older keyframe as well (the VO's anchors) is no longer a
+    bare chain: the chain's error no longer adds up step by step."""
+    bare, anchored = _chain_with_anchors(False), _chain_with_anchors(True)
+    assert bare > 0.1  # 60 steps of 4 mm, bent by the 0.1 deg ones
+    assert anchored < 0.4 * bare, (bare, anchored)

@@ -206,6 +206,29 @@ def test_anchored_keyframes_keep_the_room_loop_accurate(room_loop):
     assert len(vo._anchors) <= vo.config.keyframe_anchors
 
 
+def test_keyframe_estimates_carry_their_anchor_measurements(room_loop):
+    """A new keyframe's estimate hands the back end what its pose was fused from: the
+    measurement against the keyframe before its reference, as accurate as the reference's
+    own (1 cm, 0.5 deg against the truth; measured ~2 mm, 0.1 deg) and with a covariance."""
+    from iloco.odometry.rgbd import RgbdOdometry
+
+    frames, reference = room_loop
+    truth = {round(t, 6): T for t, T in zip(reference.timestamps, reference.poses, strict=True)}
+    vo = RgbdOdometry()
+    estimates = [vo.process(f) for f in frames]
+    keyframe_t = [e.t for e in estimates if e.keyframe]
+    with_anchors = [e for e in estimates if e.anchors]
+    assert all(e.keyframe for e in with_anchors)
+    assert len(with_anchors) >= len(keyframe_t) // 2
+    for e in with_anchors:
+        (a,) = e.anchors  # keyframe_anchors = 1
+        assert a.ref_t in keyframe_t and a.ref_t < e.ref_t < e.t
+        true_rel = invert_pose(truth[round(a.ref_t, 6)]) @ truth[round(e.t, 6)]
+        trans, rot = _pose_error(true_rel, a.T_ref_from_cam)
+        assert trans < 0.01 and rot < np.radians(0.5), (e.t, trans, np.degrees(rot))
+        assert a.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(a.covariance) > 0)
+
+
 def test_anchors_are_forgotten_after_a_loss(room_loop):
     """Lost long enough to start a new map: its first keyframe's pose is a guess, so the
     keyframes before the loss are no anchors for the ones after it."""
