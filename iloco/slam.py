@@ -40,7 +40,11 @@ behind the RGB-D VO, whose covariance keeps its own small floors:
 :class:`iloco.config.SmootherConfig` says why).
 A keyframe gets the front end's own measurement ``T_ref_from_cam`` (with its covariance,
 floored) when its reference is a smoother keyframe still in the window, else the composition
-of the front end's poses since the previous keyframe. The smoother's relative estimates
+of the front end's poses since the previous keyframe; a VO keyframe's anchor measurements
+(against the keyframe before its reference, which the VO fused its pose from) come as
+factors of their own (``smoother.vo_anchors``): without them the smoother's keyframes were a
+bare chain, which with the IMU made useless drifted to 1.74 cm on the 60 s room loop where
+the VO's own poses were 1.23. The smoother's relative estimates
 between consecutive keyframes become the global :class:`~iloco.backend.pose_graph.PoseGraph`'s
 odometry (``pose_graph.delay_s`` late, when they are well smoothed);
 :meth:`Slam.add_loop` is where loop closures come in.
