@@ -524,7 +524,8 @@ def compare_command(
     runs = []
     for k, source in enumerate(sources):
         for seed in seed_list:
-            name = _run_name(source, k) + ("" if seed is None else f"-seed{seed}")
+            name = _run_name(source, None if len(sources) == 1 else k)
+            name += "" if seed is None else f"-seed{seed}"
             runs.append((name, opener(source, seed)))
     for _, open_it in runs:
         try:
@@ -581,12 +582,12 @@ def compare_command(
     console.print(f"outputs in {out}/ ({files})")
 
 
-def _run_name(source: str, index: int) -> str:
+def _run_name(source: str, index: int | None) -> str:
     """A folder name for one compared source: its scenario or file name, made unique by
-    its position."""
+    its position among several (``index``)."""
     stem = source.split(":", 1)[1] if source.startswith("sim:") else Path(source).stem
     stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem) or "source"
-    return f"{index + 1}-{stem}"
+    return stem if index is None else f"{index + 1}-{stem}"
 
 
 def _print_comparison(result, out_dir: Path | None) -> None:

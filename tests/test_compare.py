@@ -149,3 +149,19 @@ def test_report_of_a_several_run_comparison_names_a_run_folder(compared_runs):
         load_folder(out)
     assert str(out / f"1-{paths[0].stem}") in str(err.value)
     assert load_folder(out / f"1-{paths[0].stem}").kind == "compare"
+
+
+def test_compare_seeds_runs_each_seed_of_a_simulated_source(tmp_path):
+    """`--seeds` simulates the scenario once per seed (into the cache) and names each run's
+    folder after its seed; different seeds draw different noise, so the runs differ."""
+    out = tmp_path / "seeds"
+    args = ["compare", "sim:room-loop", "-o", "duration=2.5", "-o", "fps=10"]
+    args += ["--seeds", "3,4", "--modes", "imu", "--out", str(out)]
+    result = runner.invoke(app, args, terminal_width=150)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "compare.json").read_text())
+    assert list(summary["runs"]) == ["room-loop-seed3", "room-loop-seed4"]
+    ate = summary["ate_rmse_m"]["imu"]["runs"]
+    assert ate["room-loop-seed3"] != ate["room-loop-seed4"]
+    for name in ate:
+        assert (out / name / "imu" / "trajectory.tum").exists()
