@@ -344,12 +344,7 @@ def _numbers(value: Any) -> np.ndarray | None:
 
 def drift_cells(row: DriftRow) -> tuple[str, str]:
     """A Figure-6 row's two cells, printed as ``iloco compare``'s figure6.md prints them."""
-    if row.runs == 0:
-        return "", ""
-    return (
-        f"{row.translation_mean:.3f} ± {row.translation_sd:.3f}",
-        f"{row.yaw_mean_deg:.2f} ± {row.yaw_sd_deg:.2f}",
-    )
+    return row.cells()
 
 
 def figure6_html(table: DriftTable, label: str) -> str:

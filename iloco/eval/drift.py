@@ -73,6 +73,16 @@ class DriftRow:
     yaw_mean_deg: float | None
     yaw_sd_deg: float | None
 
+    def cells(self) -> tuple[str, str]:
+        """The row's translation (m, to 0.1 mm: fusion and vision differ by millimetres)
+        and yaw cells as every table prints them; empty without runs."""
+        if self.runs == 0:
+            return "", ""
+        return (
+            f"{self.translation_mean:.4f} ± {self.translation_sd:.4f}",
+            f"{self.yaw_mean_deg:.2f} ± {self.yaw_sd_deg:.2f}",
+        )
+
 
 @dataclass(frozen=True)
 class DriftTable:
@@ -100,10 +110,8 @@ class DriftTable:
             if r.runs == 0:
                 lines.append(f"| {r.time:g} | 0 | | |")
             else:
-                lines.append(
-                    f"| {r.time:g} | {r.runs} | {r.translation_mean:.3f} ± {r.translation_sd:.3f}"
-                    f" | {r.yaw_mean_deg:.2f} ± {r.yaw_sd_deg:.2f} |"
-                )
+                translation, yaw = r.cells()
+                lines.append(f"| {r.time:g} | {r.runs} | {translation} | {yaw} |")
         return "\n".join(lines) + "\n"
 
 

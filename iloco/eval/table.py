@@ -49,15 +49,7 @@ def drift_rich_table(drift: DriftTable, title: str = "error over time") -> Table
     table.add_column("translation (m)", justify="right")
     table.add_column("yaw (deg)", justify="right")
     for r in drift.rows:
-        if r.runs == 0:
-            table.add_row(f"{r.time:g}", "0", "", "")
-        else:
-            table.add_row(
-                f"{r.time:g}",
-                str(r.runs),
-                f"{r.translation_mean:.3f} ± {r.translation_sd:.3f}",
-                f"{r.yaw_mean_deg:.2f} ± {r.yaw_sd_deg:.2f}",
-            )
+        table.add_row(f"{r.time:g}", str(r.runs), *r.cells())
     return table
 
 
