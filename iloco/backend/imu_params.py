@@ -192,9 +192,11 @@ SIM_PHONE_RESIDUAL = replace(
     name="simulated phone, CoreMotion residual",
     corrected_gyro_bias_sigma=1.3e-3,
     # Over a keyframe interval (<< 1 s) the Gauss-Markov part moves as a walk of
-    # sigma * sqrt(2 / tau) = 1.7e-3 rad/s^2/sqrt(Hz) (room-loop 60 s, app stamps: fused ATE
-    # 1.16 cm with it; 2.41 cm with the part's own 3.9e-5; 1.30 cm with 5e-3; 1.57 cm with it
-    # as white noise of 1.75e-3 rad/s/sqrt(Hz) instead).
+    # sigma * sqrt(2 / tau) = 1.7e-3 rad/s^2/sqrt(Hz) (room-loop 60 s, app stamps, before the
+    # VO's anchor factors: fused ATE 1.16 cm with it; 2.41 cm with the part's own 3.9e-5;
+    # 1.30 cm with 5e-3; 1.57 cm with it as white noise of 1.75e-3 rad/s/sqrt(Hz) instead.
+    # With them, seeds 0-3: fused/VO 0.71x on average with it, 0.66x with 5e-3, 0.67x with
+    # 1e-2, the worst seed 0.86x with each: the walk is not what is missing).
     corrected_gyro_bias_walk=1.7e-3,
 )
 
