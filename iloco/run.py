@@ -52,6 +52,13 @@ def make_front_end(mode: str, metadata: dict | None = None, config=None) -> Odom
         from iloco.odometry.rgbd import RgbdOdometry, config_for_source
 
         return RgbdOdometry(config_for_source(metadata))
+    if mode == "imu":
+        from iloco.odometry.imu import ImuOdometry, ImuOdometryConfig
+        from iloco.slam import imu_params_for
+
+        # A corrected rate (gravity-removed input) keeps only what the device's figures say.
+        sigma = imu_params_for("auto", metadata or {}).corrected_gyro_bias_sigma
+        return ImuOdometry(ImuOdometryConfig(corrected_gyro_bias_sigma=sigma))
     try:
         return getattr(importlib.import_module(module), cls)()
     except ModuleNotFoundError as err:

@@ -89,6 +89,7 @@ from iloco.backend.smoother import VisualInertialSmoother
 from iloco.config import SlamConfig
 from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose, project_to_so3
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.odometry.imu import combine_bias_priors
 from iloco.time_offset import FrameClock, TimeOffsetEstimate, TimeOffsetTracker
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
@@ -172,22 +173,6 @@ def _fit_velocity(t: FloatArray, p: FloatArray) -> FloatArray:
     A = np.stack([np.ones_like(t), t - t[0]], axis=1)
     coef, *_ = np.linalg.lstsq(A, p, rcond=None)
     return coef[1]
-
-
-def combine_bias_priors(
-    mean: FloatArray, sigma: FloatArray, prior_sigma: float
-) -> tuple[FloatArray, FloatArray]:
-    """A measured gyro bias (per-axis ``mean`` +- ``sigma``) and a prior of zero +-
-    ``prior_sigma``, information-weighted: the bias of a rate the device already corrects.
-
-    Without it a still start's mean of CoreMotion's ``rotationRate`` (its white noise only)
-    becomes the bias (simulator room-loop, app stamps: 3e-4 rad/s about the vertical, fused
-    yaw 0.79 deg at 60 s against the gyro alone's 0.57).
-    """
-    m = np.asarray(mean, dtype=float)
-    s2 = np.asarray(sigma, dtype=float) ** 2
-    p2 = float(prior_sigma) ** 2
-    return m * p2 / (p2 + s2), np.sqrt(s2 * p2 / (s2 + p2))
 
 
 def _slerp_rotations(t_knots: FloatArray, R: FloatArray, t_query: FloatArray) -> FloatArray:

@@ -58,6 +58,22 @@ SCHEMES = IMU_SCHEMES
 T_DEV_FROM_CAM = make_pose(R_CAM_FROM_DEV.T)
 
 
+def combine_bias_priors(
+    mean: FloatArray, sigma: FloatArray, prior_sigma: float
+) -> tuple[FloatArray, FloatArray]:
+    """A measured gyro bias (per-axis ``mean`` +- ``sigma``) and a prior of zero +-
+    ``prior_sigma``, information-weighted: the bias of a rate the device already corrects.
+
+    Without it a still start's mean of CoreMotion's ``rotationRate`` (its white noise only)
+    becomes the bias (simulator room-loop, app stamps: 3e-4 rad/s about the vertical, fused
+    yaw 0.79 deg at 60 s against the gyro alone's 0.57).
+    """
+    m = np.asarray(mean, dtype=float)
+    s2 = np.asarray(sigma, dtype=float) ** 2
+    p2 = float(prior_sigma) ** 2
+    return m * p2 / (p2 + s2), np.sqrt(s2 * p2 / (s2 + p2))
+
+
 @dataclass(frozen=True)
 class ImuState:
     """Device attitude ``R`` (world from device), position ``p`` and velocity ``v`` (world)."""
@@ -162,6 +178,12 @@ class ImuOdometryConfig:
     #: Known biases, subtracted from every sample (rad/s, m/s^2), added to any estimated.
     gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: For gravity-removed input, whose rate the device has already corrected: the sigma
+    #: (rad/s) of what is left of its bias, the prior that a still start's mean is weighed
+    #: against (:func:`combine_bias_priors`); None takes the mean as the bias, as for raw
+    #: input. Of a corrected rate the mean measures mostly white noise: on the simulator's
+    #: (exact correction) room loop, 60 s, the mean as the bias put the yaw 1.4 deg off.
+    corrected_gyro_bias_sigma: float | None = None
 
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
@@ -300,7 +322,12 @@ class ImuOdometry:
         )
         info = {"init": "still" if still else "moving", "init_samples": len(samples)}
         if still:
-            self._gyro_bias = self._gyro_bias + gyro.mean(axis=0)
+            bias = gyro.mean(axis=0)
+            prior = cfg.corrected_gyro_bias_sigma
+            if self._gravity_removed and prior is not None:
+                error = gyro.std(axis=0) / np.sqrt(len(gyro))
+                bias, _ = combine_bias_priors(bias, error, prior)
+            self._gyro_bias = self._gyro_bias + bias
         if self._gravity_removed:
             R0 = R_CAM_FROM_DEV.T  # T_world_from_cam0 = I: the world is the first camera
         else:

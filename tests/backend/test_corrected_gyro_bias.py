@@ -10,8 +10,8 @@ start's mean does measure (the last two tests).
 import numpy as np
 
 from iloco.backend.imu_params import IPHONE, SIM_PHONE, SIM_PHONE_RESIDUAL
+from iloco.odometry.imu import combine_bias_priors
 from iloco.sim.imu import COREMOTION_RESIDUAL, coremotion_rate_residual
-from iloco.slam import combine_bias_priors
 
 
 def test_combination_is_the_information_weighted_mean():

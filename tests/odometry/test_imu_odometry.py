@@ -113,6 +113,30 @@ def test_initialises_from_a_still_start(walk):
     assert odo.estimates[0].state == TrackingState.INITIALISING
 
 
+def test_a_corrected_rate_keeps_its_bias_prior(walk):
+    """The app's rotationRate is already bias-corrected (the simulator's exactly): a still
+    start's mean of it is white noise, and taken as the bias it turns the heading at that
+    rate. Weighed against the device's prior (1e-5 rad/s) it stays near zero; with no prior
+    (None) the mean is the bias, as before."""
+    from iloco.backend.imu_params import SIM_PHONE
+    from iloco.odometry.imu import ImuOdometryConfig
+
+    rec = synthesize_imu(walk, 0.0, 6.0, seed=4, noise=True)
+    samples = to_imu_samples(rec, "app")
+    biases = {}
+    for prior in (None, SIM_PHONE.corrected_gyro_bias_sigma):
+        odo = ImuOdometry(ImuOdometryConfig(corrected_gyro_bias_sigma=prior))
+        for s in samples:
+            odo.process(s)
+        assert odo.trajectory().meta["init"] == "still"
+        biases[prior] = np.asarray(odo.init_info["gyro_bias"])
+    n = odo.init_info["init_samples"]
+    mean = np.mean([s.gyro for s in samples[:n]], axis=0)
+    assert np.linalg.norm(mean) > 1e-4  # the white noise's mean: ~3e-4 rad/s per axis
+    np.testing.assert_allclose(biases[None], mean, rtol=0.05)
+    assert np.linalg.norm(biases[SIM_PHONE.corrected_gyro_bias_sigma]) < 1e-5
+
+
 def test_gravity_aligned_attitude_points_the_camera_along_x():
     R_true = so3_exp([0.2, -0.1, 0.7])
     f = -R_true.T @ [0.0, 0.0, -9.80665]
