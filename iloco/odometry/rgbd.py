@@ -318,6 +318,9 @@ class _Keyframe:
     dense: _Keyframe | None = None
     #: Dense retries against this keyframe that failed.
     retry_failures: int = 0
+    #: Its measurements against the keyframes before its reference that its pose was fused
+    #: from (``keyframe_anchors``), for the back end.
+    anchors: tuple[Measurement, ...] = ()
 
     @property
     def visual(self) -> bool:
@@ -564,7 +567,6 @@ class RgbdOdometry:
         self._T0 = np.eye(4) if initial_pose is None else np.asarray(initial_pose, float)
         self._kf: _Keyframe | None = None
         self._anchors: list[_Keyframe] = []  # the keyframes before the current one
-        self._kf_anchors: tuple[Measurement, ...] = ()  # the newest keyframe's, fused
         self._times: list[float] = []
         self._poses: list[FloatArray] = []
         self._last_t: float | None = None
@@ -686,21 +688,19 @@ class RgbdOdometry:
 
     def _anchor_keyframe(
         self, prep: _FramePrep, T_world: FloatArray, track: _Track | None
-    ) -> FloatArray:
+    ) -> tuple[FloatArray, tuple[Measurement, ...]]:
         """The new keyframe's pose, fused from its track against the current keyframe and
-        new tracks against the keyframes before it (``keyframe_anchors``).
+        new tracks against the keyframes before it (``keyframe_anchors``), and the anchor
+        measurements that were fused (a back end needs them as much as this pose did).
 
         Tracked against the previous keyframe alone, each keyframe inherits that keyframe's
         error plus one step's: a random walk (on the simulated room loop ~3 mm per keyframe,
         mostly lateral translation traded for rotation, which sparse depth barely tells
         apart). Measured against the keyframes before as well, the errors of the keyframes
         it hangs from average. Only visual tracks are anchored (a fallback pose stays).
-        The anchors' measurements that were fused are kept (``_kf_anchors``) for the
-        keyframe's estimate: a back end needs them as much as this pose did.
         """
         cfg = self.config
         old = self._kf
-        self._kf_anchors = ()
         if (
             cfg.keyframe_anchors <= 0
             or track is None
@@ -709,7 +709,7 @@ class RgbdOdometry:
             or old is None
             or self._lost_since is not None
         ):
-            return T_world
+            return T_world, ()
         saved = dict(self.timings)
         spent: dict[str, float] = {}
         clock = _Clock(spent)
@@ -729,14 +729,14 @@ class RgbdOdometry:
                 scaled = measured.covariance * cfg.covariance_scale
                 measurements.append(Measurement(kf.t, measured.T_kf_from_cur.copy(), scaled))
         T_new, used = fuse_poses(T_world, candidates, cfg.anchor_chi2)
-        self._kf_anchors = tuple(m for m, u in zip(measurements, used[1:], strict=True) if u)
+        fused = tuple(m for m, u in zip(measurements, used[1:], strict=True) if u)
         clock("anchor")
         # The anchors' stages are counted apart, not as tracking's.
         self.timings.clear()
         self.timings.update(saved, anchor=spent["anchor"])
         if self._last_t == prep.frame.t and self._last_T is not None:
             self._last_T = T_new.copy()  # the motion model goes on from the fused pose
-        return T_new
+        return T_new, fused
 
     def _make_keyframe(
         self, prep: _FramePrep, T_world: FloatArray, track: _Track | None = None
@@ -747,8 +747,9 @@ class RgbdOdometry:
         if self._kf is None or self._lost_since is not None:
             self._anchors = []  # a new map: nothing before it to anchor to
         if visual:
-            T_world = self._anchor_keyframe(prep, T_world, track)
+            T_world, anchors = self._anchor_keyframe(prep, T_world, track)
             kf = _reference_keyframe(prep, T_world, self.config)
+            kf.anchors = anchors
         else:
             kf = _Keyframe(
                 prep.frame.t, T_world.copy(), prep.frame, None, None, np.zeros((0, 3)), None
@@ -946,7 +947,7 @@ class RgbdOdometry:
                 estimate,
                 keyframe=True,
                 T_world_from_cam=self._kf.T_world_from_kf.copy(),
-                anchors=self._kf_anchors,
+                anchors=self._kf.anchors,
             )
         self._remember_previous(prep, estimate.T_world_from_cam)
         clock("keyframe")
