@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from iloco import __version__
-from iloco.config import SlamConfig
+from iloco.config import SlamConfig, load_config
 from iloco.eval import evaluate
 from iloco.eval.drift import DEFAULT_TIMES, drift_table
 from iloco.odometry.base import PoseEstimate
@@ -144,7 +144,7 @@ def main() -> None:
     for col in ("variant", "fused / VO ATE per seed (cm)", "ratio mean / max", "replay s"):
         table.add_column(col)
     for name, data in variants.items():
-        config = SlamConfig.model_validate(data)
+        config = load_config(overrides=data)
         runs, ratios, cells, wall = [], {}, [], 0.0
         for s in seeds:
             slam, seconds = replay(sessions[s], vos[s], config)
