@@ -27,6 +27,12 @@ and a Gauss-Markov process (sigma 1.2e-3 rad/s, 1 s), measured on a real recordi
 :mod:`iloco.sim.imu`): ``corrected_gyro_bias_sigma`` is their sum in quadrature, 1.3e-3, and
 ``corrected_gyro_bias_walk`` (the bias walk for the app's corrected rate only) the walk that the
 Gauss-Markov part is over short spans, ``sigma * sqrt(2 / tau)`` = 1.7e-3 rad/s^2/sqrt(Hz).
+A walk alone wanders without bound (1.7e-3 x sqrt(60 s) = 1.3e-2 rad/s in a minute, ten times
+what the residual ever reaches), so the VO's errors could drag the bias anywhere;
+``corrected_gyro_tau`` gives each keyframe's bias a prior about zero that, with the walk, makes
+the chain the Gauss-Markov process itself (:func:`gauss_markov_node_sigma`). The real phone's
+corrected rate (``IPHONE``) takes the same walk and correlation time, measured on the real
+recording, about its own looser sigma.
 
 **Real iPhone** (``IPHONE``): phones carry consumer MEMS parts of the Bosch BMI / TDK ICM
 class. Their datasheets give, in order of magnitude: gyro noise density 0.003-0.008 deg/s/sqrt(Hz)
@@ -47,6 +53,7 @@ trajectory in turns; too large only costs some of the IMU's smoothing.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import gtsam
@@ -74,6 +81,25 @@ def white_noise_density(values: ArrayLike, rate: float) -> FloatArray:
     return np.sqrt(np.mean(second**2, axis=0) / 6.0) / np.sqrt(rate)
 
 
+def gauss_markov_node_sigma(sigma: float, tau: float, dt: float) -> float:
+    """Sigma of the prior about zero that each node of a random-walk chain needs for the chain
+    to be a stationary Gauss-Markov process (stationary ``sigma``, correlation time ``tau``,
+    nodes ``dt`` apart).
+
+    The process's transition ``b_k = a b_{k-1} + w``, ``a = exp(-dt / tau)``,
+    ``var(w) = sigma^2 (1 - a^2)``, has the cost ``(b_k - a b_{k-1})^2 / var(w)`` =
+    ``a (b_k - b_{k-1})^2 / var(w)`` (a walk of variance ``sigma^2 (1 - a^2) / a``: over short
+    ``dt`` a walk of density ``sigma sqrt(2 / tau)``) plus ``(1 - a) b_k^2 / var(w)`` minus
+    ``a (1 - a) b_{k-1}^2 / var(w)``. With equal spacing the node's own two terms leave a prior
+    of variance ``sigma^2 (1 + a) / (1 - a)``; the newest node, whose next interval is not
+    known yet, is left a little looser than the process (never tighter).
+    """
+    if not (sigma > 0 and tau > 0 and dt > 0):
+        raise ValueError(f"need sigma, tau, dt > 0; got {sigma}, {tau}, {dt}")
+    a = math.exp(-dt / tau)
+    return sigma * math.sqrt((1.0 + a) / -math.expm1(-dt / tau))
+
+
 @dataclass(frozen=True)
 class ImuParams:
     """Continuous-time noise densities of one IMU, and how to hand them to GTSAM."""
@@ -95,6 +121,11 @@ class ImuParams:
     #: not as the part's own bias (``preintegration(gravity_removed=True)`` uses them).
     corrected_gyro_noise: float | None = None
     corrected_gyro_bias_walk: float | None = None
+    #: That residual as a Gauss-Markov process of this correlation time (s) and stationary
+    #: sigma ``corrected_gyro_bias_sigma`` (None: a plain walk): each keyframe's bias also
+    #: gets a prior about zero (:func:`gauss_markov_node_sigma`), so that the walk cannot
+    #: carry it further from zero than the process goes.
+    corrected_gyro_tau: float | None = None
 
     def __post_init__(self) -> None:
         values = (
@@ -106,7 +137,13 @@ class ImuParams:
             self.corrected_gyro_bias_sigma,
         )
         values += tuple(
-            v for v in (self.corrected_gyro_noise, self.corrected_gyro_bias_walk) if v is not None
+            v
+            for v in (
+                self.corrected_gyro_noise,
+                self.corrected_gyro_bias_walk,
+                self.corrected_gyro_tau,
+            )
+            if v is not None
         )
         if not all(np.isfinite(v) and v > 0 for v in values):
             raise ValueError(f"IMU noise figures must be positive and finite, got {values}")
@@ -125,6 +162,7 @@ class ImuParams:
             None
             if self.corrected_gyro_bias_walk is None
             else self.corrected_gyro_bias_walk * factor,
+            self.corrected_gyro_tau,
         )
 
     def gyro_figures(self, gravity_removed: bool = False) -> tuple[float, float]:
@@ -135,6 +173,13 @@ class ImuParams:
         noise = self.gyro_noise if self.corrected_gyro_noise is None else self.corrected_gyro_noise
         walk = self.corrected_gyro_bias_walk
         return noise, self.gyro_bias_walk if walk is None else walk
+
+    def gyro_bias_node_sigma(self, dt: float, gravity_removed: bool = False) -> float | None:
+        """Per-axis sigma (rad/s) of a keyframe's gyro-bias prior about zero, ``dt`` after the
+        previous keyframe; None when the gyro input's bias is a plain walk."""
+        if not gravity_removed or self.corrected_gyro_tau is None:
+            return None
+        return gauss_markov_node_sigma(self.corrected_gyro_bias_sigma, self.corrected_gyro_tau, dt)
 
     def preintegration(self, gravity_removed: bool = False) -> gtsam.PreintegrationCombinedParams:
         """GTSAM's parameters, z-up world: real gravity for raw specific force, 0 without.
@@ -198,6 +243,10 @@ SIM_PHONE_RESIDUAL = replace(
     # With them, seeds 0-3: fused/VO 0.71x on average with it, 0.66x with 5e-3, 0.67x with
     # 1e-2, the worst seed 0.86x with each: the walk is not what is missing).
     corrected_gyro_bias_walk=1.7e-3,
+    # The walk's missing half: a prior about zero at each keyframe. Seeds 0-4 (60 s, app
+    # stamps): fused/VO 0.57x on average (1.26 / 0.80 / 0.80 / 0.87 / 1.06 cm against the VO's
+    # 1.57 / 1.20 / 1.65 / 1.77 / 2.46), worst 0.80x; the walk alone 0.69x, worst 0.86x.
+    corrected_gyro_tau=1.0,
 )
 
 #: A real iPhone: datasheet figures of its MEMS class, inflated (see the module docstring).
@@ -209,4 +258,11 @@ IPHONE = ImuParams(
     accel_bias_walk=1.0e-2,
     # CoreMotion's bias estimate is good to about 0.1 deg/s once it has settled.
     corrected_gyro_bias_sigma=2e-3,
+    # What is left of it moves as measured on a real phone (SIM_PHONE_RESIDUAL): these figures
+    # on the simulator's room loop (60 s, app stamps, seeds 0-4), fused/VO with CoreMotion's
+    # residual 0.61x on average against 0.76x with the part's walk (1e-4), and 0.58x against
+    # 0.59x with the exact correction. No real recording of the app's stream has vision and a
+    # reference to check them on.
+    corrected_gyro_bias_walk=1.7e-3,
+    corrected_gyro_tau=1.0,
 )

@@ -45,6 +45,8 @@ CAUCHY_K = 4.0
 ROTATION_GATE = 25.9
 #: Keyframe times closer than this (s) are the same keyframe.
 TIME_TOLERANCE = 1e-6
+#: The accelerometer half of a gyro-bias prior (m/s^2): so loose that it says nothing.
+FREE_ACCEL_BIAS_SIGMA = 100.0
 
 
 def robust_noise(
@@ -296,6 +298,16 @@ class VisualInertialSmoother:
         graph.add(
             gtsam.CombinedImuFactor(X(i - 1), V(i - 1), X(i), V(i), B(i - 1), B(i), self._pim)
         )
+        node_sigma = self.params.gyro_bias_node_sigma(t - t_prev, self.gravity_removed)
+        if node_sigma is not None:
+            # The corrected rate's residual is mean-reverting (Gauss-Markov): the walk alone
+            # would let the VO's errors drag the bias away from zero for good.
+            sigmas = np.array([FREE_ACCEL_BIAS_SIGMA] * 3 + [node_sigma] * 3)
+            graph.add(
+                gtsam.PriorFactorConstantBias(
+                    B(i), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+                )
+            )
         if relative is not None:
             Z_dev, cov_dev = self._to_device(*relative)
             graph.add(

@@ -61,8 +61,9 @@ ARKit's poses (60 Hz, per-interval mean rates, clock offset fitted: -2 ms):
   turns), so the model is a little pessimistic past 30 s and a little optimistic below 5 s.
 
 Not the default: the acceptance figures of the fusion were set on the exact correction, and
-with the residual the room-loop's fused ATE (60 s, app stamps, seeds 0-3) is 1.26 / 0.83 /
-0.80 / 1.52 cm against the VO's 1.57 / 1.20 / 1.65 / 1.77 (0.81 / 0.66 / 0.74 / 0.76 without);
+with the residual the room-loop's fused ATE (60 s, app stamps, seeds 0-4) is 1.26 / 0.80 /
+0.80 / 0.87 / 1.06 cm against the VO's 1.57 / 1.20 / 1.65 / 1.77 / 2.46 (0.81 / 0.66 / 0.74 /
+0.76 / 0.53 without; ``bench/bench_fusion_seeds.py --gyro-residual``);
 ``bench/bench_coremotion_residual.py`` measures the real recording.
 """
 

@@ -7,11 +7,28 @@ the zero prior the simulator's corrected rate stands for, the start's bias is co
 start's mean does measure (the last two tests).
 """
 
-import numpy as np
+from dataclasses import replace
 
-from iloco.backend.imu_params import IPHONE, SIM_PHONE, SIM_PHONE_RESIDUAL
+import numpy as np
+import pytest
+
+from iloco.backend.imu_params import (
+    IPHONE,
+    SIM_PHONE,
+    SIM_PHONE_RESIDUAL,
+    gauss_markov_node_sigma,
+)
+from iloco.backend.replay import noisy_relative_poses, replay
+from iloco.backend.smoother import VisualInertialSmoother, pose_covariance
+from iloco.geometry import invert_pose
 from iloco.odometry.imu import combine_bias_priors
-from iloco.sim.imu import COREMOTION_RESIDUAL, coremotion_rate_residual
+from iloco.sim.imu import (
+    COREMOTION_RESIDUAL,
+    coremotion_rate_residual,
+    synthesize_imu,
+    to_imu_samples,
+)
+from iloco.sim.motion import make_motion
 
 
 def test_combination_is_the_information_weighted_mean():
@@ -98,3 +115,88 @@ def test_corrected_rate_figures_reach_the_preintegration_of_gravity_removed_inpu
     raw = p.preintegration(gravity_removed=False)
     np.testing.assert_allclose(np.diag(raw.getGyroscopeCovariance()), p.gyro_noise**2)
     np.testing.assert_allclose(np.diag(raw.getBiasOmegaCovariance()), p.gyro_bias_walk**2)
+
+
+def _ar1_precision(sigma: float, a: float, n: int) -> np.ndarray:
+    """The inverse covariance of n samples of a stationary AR(1) process."""
+    idx = np.arange(n)
+    return np.linalg.inv(sigma**2 * a ** np.abs(idx[:, None] - idx[None, :]))
+
+
+def test_walk_plus_node_priors_is_the_gauss_markov_process():
+    """A chain of between factors of the process's walk variance, each node after the first
+    given ``gauss_markov_node_sigma`` (the first: ``sigma sqrt(1 + a)``, what is left of the
+    stationary prior once the first transition is split), has the process's own precision,
+    but for the newest node, which is left looser (never tighter)."""
+    sigma, tau, dt, n = 1.3e-3, 1.0, 0.4, 8
+    a = np.exp(-dt / tau)
+    walk_var = sigma**2 * (1 - a * a) / a
+    node = gauss_markov_node_sigma(sigma, tau, dt)
+    chain = np.zeros((n, n))
+    chain[0, 0] = 1.0 / (sigma**2 * (1 + a))
+    for k in range(1, n):
+        chain[k - 1 : k + 1, k - 1 : k + 1] += np.array([[1, -1], [-1, 1]]) / walk_var
+        chain[k, k] += 1.0 / node**2
+    exact = _ar1_precision(sigma, a, n)
+    tol = 1e-9 * exact.max()
+    np.testing.assert_allclose(chain[:-1, :-1], exact[:-1, :-1], atol=tol)
+    np.testing.assert_allclose(chain[-1, :-1], exact[-1, :-1], atol=tol)
+    assert chain[-1, -1] < exact[-1, -1]
+    # Over short spans the walk is the density sigma * sqrt(2 / tau) that the params carry
+    # for the simulator's Gauss-Markov part.
+    gm, short = COREMOTION_RESIDUAL.corrected_rate_sigma, 0.05
+    a_short = np.exp(-short / tau)
+    assert np.sqrt(gm**2 * (1 - a_short**2) / a_short / short) == pytest.approx(
+        SIM_PHONE_RESIDUAL.corrected_gyro_bias_walk, rel=0.05
+    )
+    # Far apart, nodes are independent draws of the process: the prior is its sigma.
+    assert gauss_markov_node_sigma(sigma, tau, 50.0) == pytest.approx(sigma)
+    with pytest.raises(ValueError):
+        gauss_markov_node_sigma(sigma, tau, 0.0)
+
+
+def test_node_priors_reach_gravity_removed_input_with_a_correlation_time_only():
+    assert SIM_PHONE_RESIDUAL.gyro_bias_node_sigma(0.4, gravity_removed=True) == pytest.approx(
+        gauss_markov_node_sigma(SIM_PHONE_RESIDUAL.corrected_gyro_bias_sigma, 1.0, 0.4)
+    )
+    assert SIM_PHONE_RESIDUAL.gyro_bias_node_sigma(0.4, gravity_removed=False) is None
+    assert SIM_PHONE.gyro_bias_node_sigma(0.4, gravity_removed=True) is None
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gauss_markov_bias_follows_coremotions_residual_closer_than_a_walk(seed: int):
+    """30 s of the simulator's room loop with CoreMotion's residual in the corrected rate,
+    relative poses at 2.5 Hz with independent noise (0.1 deg, 3 mm, a VO's): with the node
+    priors the smoother's gyro bias follows the residual (its mean over each keyframe
+    interval) at least 25 % closer than with the walk alone (measured: 1.0-1.2 against
+    1.7-1.9 mrad/s rms over 4 seeds of 40 s), and stays within 2 sigma of zero where the walk
+    wanders to 3.5-5 sigma."""
+    duration, every = 30.0, 40
+    motion = make_motion("room-loop", duration=duration, seed=seed)
+    rec = synthesize_imu(
+        motion, 0.0, duration, rate=100.0, seed=seed, noise_model=COREMOTION_RESIDUAL
+    )
+    T_wd = np.tile(np.eye(4), (len(rec.knots), 1, 1))
+    T_wd[:, :3, :3], T_wd[:, :3, 3] = rec.R_world_from_dev, rec.p_world_dev
+    T_dev_from_cam = invert_pose(motion.T_cam_from_dev)
+    kf = np.arange(0, len(rec) + 1, every)
+    sr, st = np.deg2rad(0.1), 0.003
+    relatives = list(noisy_relative_poses((T_wd @ T_dev_from_cam)[kf], sr, st, "relative", seed))
+    samples = to_imu_samples(rec, "app")
+    # B(k) holds over the interval from keyframe k (the last keyframe's: the one before).
+    starts = np.minimum(kf, kf[-2])
+    truth = np.array([rec.rotation_rate_residual[a : a + every].mean(axis=0) for a in starts])
+    sigma = SIM_PHONE_RESIDUAL.corrected_gyro_bias_sigma
+    errors, largest = {}, {}
+    for name, params in (
+        ("gauss-markov", SIM_PHONE_RESIDUAL),
+        ("walk", replace(SIM_PHONE_RESIDUAL, corrected_gyro_tau=None)),
+    ):
+        sm = VisualInertialSmoother(params, gravity_removed=True, T_dev_from_cam=T_dev_from_cam)
+        states = [sm.initialise(rec.knots[0], T_wd[0], rec.v_world_dev[0], sigma_bias_gyro=sigma)]
+        states += replay(sm, samples, rec.knots[kf], relatives, pose_covariance(sr, st)).states
+        bias = np.stack([s.bias_gyro for s in states])
+        errors[name] = np.sqrt(np.mean((bias - truth) ** 2))
+        largest[name] = np.abs(bias).max()
+    assert errors["gauss-markov"] < 0.75 * errors["walk"]
+    assert largest["gauss-markov"] < 2.0 * sigma < largest["walk"]
