@@ -53,8 +53,8 @@ def make_front_end(mode: str, metadata: dict | None = None, config=None) -> Odom
 
         return RgbdOdometry(config_for_source(metadata))
     if mode == "imu":
+        from iloco.backend.imu_params import imu_params_for
         from iloco.odometry.imu import ImuOdometry, ImuOdometryConfig
-        from iloco.slam import imu_params_for
 
         # A corrected rate (gravity-removed input) keeps only what the device's figures say.
         sigma = imu_params_for("auto", metadata or {}).corrected_gyro_bias_sigma

@@ -76,13 +76,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.backend.imu_params import (
-    EUROC_IN_FLIGHT,
-    IPHONE,
-    SIM_PHONE,
-    SIM_PHONE_RESIDUAL,
-    ImuParams,
-)
+from iloco.backend.imu_params import imu_params_for
 from iloco.backend.live import ImuPropagator
 from iloco.backend.pose_graph import PoseGraph
 from iloco.backend.smoother import VisualInertialSmoother
@@ -99,20 +93,6 @@ TRACKED = (TrackingState.OK, TrackingState.RECOVERED, TrackingState.INITIALISING
 IMU_TIMES_KEPT = 20000
 #: Gyro samples kept for the front end's rotation hint (s): a longer gap gets no hint.
 GYRO_KEPT_S = 2.0
-
-
-def imu_params_for(name: str, metadata: dict) -> ImuParams:
-    """The IMU noise figures: named, or ("auto") from the source.
-
-    EuRoC's are those measured on its flying MAV, not the datasheet's (see
-    :mod:`iloco.backend.imu_params`).
-    """
-    if name == "auto":
-        source = str(metadata.get("source", "")).lower()
-        name = "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
-    if name == "sim" and metadata.get("coremotion_rate_residual"):
-        return SIM_PHONE_RESIDUAL
-    return {"sim": SIM_PHONE, "euroc": EUROC_IN_FLIGHT, "iphone": IPHONE}[name]
 
 
 def dev_from_cam(metadata: dict) -> FloatArray:

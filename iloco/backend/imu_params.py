@@ -266,3 +266,17 @@ IPHONE = ImuParams(
     corrected_gyro_bias_walk=1.7e-3,
     corrected_gyro_tau=1.0,
 )
+
+
+def imu_params_for(name: str, metadata: dict) -> ImuParams:
+    """The IMU noise figures: named, or ("auto") from the source.
+
+    EuRoC's are those measured on its flying MAV, not the datasheet's (see
+    :mod:`iloco.backend.imu_params`).
+    """
+    if name == "auto":
+        source = str(metadata.get("source", "")).lower()
+        name = "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
+    if name == "sim" and metadata.get("coremotion_rate_residual"):
+        return SIM_PHONE_RESIDUAL
+    return {"sim": SIM_PHONE, "euroc": EUROC_IN_FLIGHT, "iphone": IPHONE}[name]

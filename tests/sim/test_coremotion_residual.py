@@ -112,8 +112,8 @@ def test_the_default_draws_no_residual_and_the_same_raw_samples():
 
 
 def test_a_session_with_the_residual_says_so_and_gets_its_imu_figures():
+    from iloco.backend.imu_params import imu_params_for
     from iloco.sim.session import SimOptions
-    from iloco.slam import imu_params_for
     from iloco.sources.sim import cache_key
 
     plain = SimOptions(duration=30.0, timing="app")
