@@ -83,7 +83,7 @@ from iloco.backend.smoother import VisualInertialSmoother
 from iloco.config import SlamConfig
 from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose, project_to_so3
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
-from iloco.odometry.imu import combine_bias_priors
+from iloco.odometry.imu import combine_bias_priors, still_gyro_mean
 from iloco.time_offset import FrameClock, TimeOffsetEstimate, TimeOffsetTracker
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
@@ -587,8 +587,7 @@ class Slam:
         if len(gyro) < 10 or np.any(gyro.std(axis=0) >= self.config.init.still_gyro_std):
             return None
         cfg = self.config.init
-        sigma = cfg.still_bias_sigma_factor * gyro.std(axis=0) / np.sqrt(len(gyro))
-        return gyro.mean(axis=0), np.maximum(sigma, cfg.min_sigma_bias_gyro)
+        return still_gyro_mean(gyro, cfg.still_bias_sigma_factor, cfg.min_sigma_bias_gyro)
 
     def _start_fusion(self) -> PoseEstimate | None:
         """Initialise the smoother and replay the warm-up through it; the estimate of the

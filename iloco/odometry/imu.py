@@ -58,6 +58,19 @@ SCHEMES = IMU_SCHEMES
 T_DEV_FROM_CAM = make_pose(R_CAM_FROM_DEV.T)
 
 
+def still_gyro_mean(
+    gyro: ArrayLike, factor: float = 1.0, floor: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
+    """A still window's mean gyro (the bias it measures) and how well it knows it, per axis:
+    ``factor`` standard errors of the mean (the samples' SD over sqrt(count)), at least
+    ``floor``."""
+    g = np.asarray(gyro, dtype=float)
+    if g.ndim != 2 or g.shape[1] != 3 or g.shape[0] < 1:
+        raise ValueError(f"need (N, 3) gyro samples, got {g.shape}")
+    sigma = factor * g.std(axis=0) / np.sqrt(g.shape[0])
+    return g.mean(axis=0), np.maximum(sigma, floor)
+
+
 def combine_bias_priors(
     mean: FloatArray, sigma: FloatArray, prior_sigma: float
 ) -> tuple[FloatArray, FloatArray]:
@@ -322,10 +335,9 @@ class ImuOdometry:
         )
         info = {"init": "still" if still else "moving", "init_samples": len(samples)}
         if still:
-            bias = gyro.mean(axis=0)
+            bias, error = still_gyro_mean(gyro)
             prior = cfg.corrected_gyro_bias_sigma
             if self._gravity_removed and prior is not None:
-                error = gyro.std(axis=0) / np.sqrt(len(gyro))
                 bias, _ = combine_bias_priors(bias, error, prior)
             self._gyro_bias = self._gyro_bias + bias
         if self._gravity_removed:

@@ -21,7 +21,7 @@ from iloco.backend.imu_params import (
 from iloco.backend.replay import noisy_relative_poses, replay
 from iloco.backend.smoother import VisualInertialSmoother, pose_covariance
 from iloco.geometry import invert_pose
-from iloco.odometry.imu import combine_bias_priors
+from iloco.odometry.imu import combine_bias_priors, still_gyro_mean
 from iloco.sim.imu import (
     COREMOTION_RESIDUAL,
     coremotion_rate_residual,
@@ -41,6 +41,23 @@ def test_combination_is_the_information_weighted_mean():
     np.testing.assert_allclose(s_loose, sigma, rtol=1e-6)
 
 
+def test_still_mean_and_its_standard_error():
+    """400 samples of SD 2e-3 about a bias: the mean's standard error is 1e-4; Slam's still
+    start states twice that, and never less than its floor."""
+    rng = np.random.default_rng(5)
+    bias = np.array([1e-3, -2e-3, 5e-4])
+    gyro = bias + rng.normal(0.0, 2e-3, (400, 3))
+    mean, sigma = still_gyro_mean(gyro)
+    np.testing.assert_allclose(sigma, 1e-4, rtol=0.1)
+    assert np.all(np.abs(mean - bias) < 4 * sigma)
+    _, doubled = still_gyro_mean(gyro, factor=2.0)
+    np.testing.assert_allclose(doubled, 2 * sigma)
+    _, floored = still_gyro_mean(gyro, factor=2.0, floor=1e-3)
+    np.testing.assert_allclose(floored, 1e-3)
+    with pytest.raises(ValueError):
+        still_gyro_mean(np.zeros((5, 2)))
+
+
 def test_still_start_on_a_corrected_rate_is_consistent_and_closer():
     """Monte Carlo: 1 s at 100 Hz of the simulator's corrected gyro (white noise, no bias).
     The window's mean alone (Slam's still start: 2 standard errors) is off by its standard
@@ -50,8 +67,7 @@ def test_still_start_on_a_corrected_rate_is_consistent_and_closer():
     rate, n, trials = 100.0, 100, 2000
     per_sample = SIM_PHONE.gyro_noise * np.sqrt(rate)
     gyro = rng.normal(0.0, per_sample, (trials, n, 3))
-    mean = gyro.mean(axis=1)
-    sigma = 2.0 * gyro.std(axis=1) / np.sqrt(n)
+    mean, sigma = np.array([still_gyro_mean(g, factor=2.0) for g in gyro]).transpose(1, 0, 2)
     m, s = combine_bias_priors(mean, sigma, SIM_PHONE.corrected_gyro_bias_sigma)
     rms_alone = np.sqrt(np.mean(mean**2))
     rms_combined = np.sqrt(np.mean(m**2))
