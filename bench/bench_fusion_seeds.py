@@ -8,7 +8,9 @@ warm-up, smoother, pose graph) with the recorded estimates as its front end; it 
 full ``iloco run --mode fused`` exactly (the same final trajectory).
 
 Per seed: the fused (final) ATE against the VO's, and their ratio; over the seeds: the
-Figure-6 table of the fused and the VO (mean over seeds), and which is lower at each time.
+Figure-6 table of the IMU alone, the VO and the fused (mean over seeds), and, per variant, the
+three from the lowest error to the highest at each time (what ``iloco compare --seeds``
+prints, in a minute instead of ten).
 Each ``--variant NAME=KEY=VALUE[,KEY=VALUE...]`` is a config overlay (dotted keys of
 :class:`iloco.config.SlamConfig`), replayed beside the defaults.
 
@@ -32,15 +34,17 @@ from rich.console import Console
 from rich.table import Table
 
 from iloco import __version__
+from iloco.compare import error_order
 from iloco.config import SlamConfig, load_config
 from iloco.eval import evaluate
 from iloco.eval.drift import DEFAULT_TIMES, drift_table
 from iloco.odometry.base import PoseEstimate
 from iloco.odometry.rgbd import RgbdOdometry, config_for_source
 from iloco.recording import SessionReader
+from iloco.run import make_front_end
 from iloco.slam import Slam
 from iloco.sources.sim import cache_dir, open_simulated
-from iloco.types import RgbdFrame, Trajectory
+from iloco.types import ImuSample, RgbdFrame, Trajectory
 
 
 class RecordedVo:
@@ -95,6 +99,15 @@ def overlay(text: str) -> dict:
     return data
 
 
+def imu_only(session: SessionReader) -> Trajectory:
+    """``iloco run --mode imu``'s trajectory: the IMU odometry over the session's samples."""
+    odometry = make_front_end("imu", session.metadata)
+    for event in session.events(decode_video=False):
+        if isinstance(event, ImuSample):
+            odometry.process(event)
+    return odometry.trajectory()
+
+
 def replay(session: SessionReader, vo: RecordedVo, config: SlamConfig) -> tuple[Slam, float]:
     slam = Slam(config, metadata=session.metadata, front_end=vo)
     start = time.perf_counter()
@@ -137,9 +150,11 @@ def main() -> None:
     refs = {s: sessions[s].reference() for s in seeds}
     vo_ate = {s: _ate(refs[s], vos[s].trajectory()) for s in seeds}
     vo_table = drift_table([(refs[s], vos[s].trajectory()) for s in seeds])
+    imu_table = drift_table([(refs[s], imu_only(sessions[s])) for s in seeds])
     results: dict = {"seeds": seeds, "duration_s": args.duration, "variants": {}}
     results["gyro_residual"] = args.gyro_residual
     results["vo"] = {"ate_m": vo_ate, "figure6": vo_table.as_dict()}
+    results["imu"] = {"figure6": imu_table.as_dict()}
     table = Table(title=f"{args.scenario} {args.duration:g} s, app stamps, seeds {args.seeds}")
     for col in ("variant", "fused / VO ATE per seed (cm)", "ratio mean / max", "replay s"):
         table.add_column(col)
@@ -169,6 +184,7 @@ def main() -> None:
             "ratio": ratios,
             "figure6": fused.as_dict(),
             "fused_lower_than_vo": lower,
+            "order": error_order({"imu": imu_table, "vo": vo_table, "fused": fused}),
             "replay_s": wall,
         }
         r = list(ratios.values())
@@ -178,16 +194,23 @@ def main() -> None:
     figure6.add_column("")
     for t in DEFAULT_TIMES:
         figure6.add_column(f"{t:g} s", justify="right")
-    figure6.add_row(
-        "vo",
-        *(f"{100 * r.translation_mean:.2f}/{r.yaw_mean_deg:.2f}" for r in vo_table.rows if r.runs),
-    )
+    for label, t in (("imu", imu_table), ("vo", vo_table)):
+        figure6.add_row(
+            label,
+            *(f"{100 * r.translation_mean:.2f}/{r.yaw_mean_deg:.2f}" for r in t.rows if r.runs),
+        )
     for name, v in results["variants"].items():
         rows = [r for r in v["figure6"]["rows"] if r["runs"]]
         figure6.add_row(
             name, *(f"{100 * r['translation_mean']:.2f}/{r['yaw_mean_deg']:.2f}" for r in rows)
         )
     console.print(figure6)
+    for name, v in results["variants"].items():
+        cells = [
+            f"{o['time']:g} s: {'<'.join(o['translation'])}, {'<'.join(o['yaw'])}"
+            for o in v["order"]
+        ]
+        console.print(f"{name}, lowest to highest (translation, yaw): " + "; ".join(cells))
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "fusion_seeds.json"
     path.write_text(json.dumps(results, indent=2, default=str) + "\n")
