@@ -177,6 +177,11 @@ def test_node_priors_reach_gravity_removed_input_with_a_correlation_time_only():
     )
     assert SIM_PHONE_RESIDUAL.gyro_bias_node_sigma(0.4, gravity_removed=False) is None
     assert SIM_PHONE.gyro_bias_node_sigma(0.4, gravity_removed=True) is None
+    # A real phone's corrected rate keeps the residual measured on one: the same process.
+    assert IPHONE.gyro_bias_node_sigma(0.4, gravity_removed=True) == pytest.approx(
+        gauss_markov_node_sigma(IPHONE.corrected_gyro_bias_sigma, 1.0, 0.4)
+    )
+    assert IPHONE.gyro_figures(gravity_removed=True)[1] == SIM_PHONE_RESIDUAL.gyro_figures(True)[1]
 
 
 @pytest.mark.parametrize("seed", [0, 1])
