@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iloco.eval.drift import DEFAULT_TIMES, DriftTable, drift_table
+from iloco.eval.drift import DEFAULT_TIMES, DriftTable, drift_table, mean_sd
 from iloco.run import FRONT_ENDS, RunResult, run_source, up_axis
 from iloco.sources.base import Source
 
@@ -149,11 +149,8 @@ def compare_runs(
     ate = {}
     for mode in first.modes:
         values = [r.summary["modes"][mode]["ate_rmse_m"] for r in results.values()]
-        ate[mode] = {
-            "mean": float(np.mean(values)),
-            "sd": float(np.std(values, ddof=1)) if len(values) > 1 else 0.0,
-            "runs": dict(zip(names, values, strict=True)),
-        }
+        mean, sd = mean_sd(values)
+        ate[mode] = {"mean": mean, "sd": sd, "runs": dict(zip(names, values, strict=True))}
     title = ", ".join(names)
     summary = {
         "runs": {name: r.summary for name, r in results.items()},

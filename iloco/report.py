@@ -342,16 +342,11 @@ def _numbers(value: Any) -> np.ndarray | None:
     return np.asarray(value, dtype=float)
 
 
-def drift_cells(row: DriftRow) -> tuple[str, str]:
-    """A Figure-6 row's two cells, printed as ``iloco compare``'s figure6.md prints them."""
-    return row.cells()
-
-
 def figure6_html(table: DriftTable, label: str) -> str:
     """The Figure-6 table of one mode (``class="figure6"``, ``data-mode`` = its label)."""
     rows = []
     for r in table.rows:
-        trans, yaw = drift_cells(r)
+        trans, yaw = r.cells()
         rows.append((f"{r.time:g}", r.runs, trans, yaw))
     return _table(
         ["time (s)", "runs", "translation error (m)", "yaw error (deg)"],
@@ -1135,7 +1130,7 @@ def _figure6_side_by_side(scores: dict[str, RunScores]) -> str:
     for k, row in enumerate(first.rows):
         cells: list[str] = [f"{row.time:g}"]
         for table in tables.values():
-            cells += list(drift_cells(table.rows[k]))
+            cells += list(table.rows[k].cells())
         rows.append(cells)
     return "<p><b>side by side</b></p>" + _table(headers, rows, attrs='class="figure6-all"')
 
@@ -1154,7 +1149,7 @@ def _figure6_agreement(
         if not sc.scored or not isinstance(stored, dict):
             continue
         for row, old in zip(sc.scored[0].table.rows, stored.get("rows", []), strict=False):
-            if drift_cells(row) != drift_cells(DriftRow(**old)):
+            if row.cells() != DriftRow(**old).cells():
                 differ.append(f"{name} at {row.time:g} s")
     if differ:
         return [_note("figure6.json differs from the files: " + ", ".join(differ), "warn")]

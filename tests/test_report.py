@@ -19,7 +19,7 @@ from iloco.compare import compare_modes
 from iloco.eval import evaluate
 from iloco.eval.drift import DriftRow, drift_table
 from iloco.recording import SessionReader
-from iloco.report import NotARunFolder, _spans, _stats_table, drift_cells, write_report
+from iloco.report import NotARunFolder, _spans, _stats_table, write_report
 from iloco.run import up_axis
 from iloco.sources.registry import open_source
 from iloco.trajectory_io import read_tum
@@ -104,7 +104,7 @@ def figure6_tables(page: Page, cls: str = "figure6") -> dict[str, list[list[str]
 
 
 def expected_rows(table) -> list[list[str]]:
-    return [[f"{r.time:g}", str(r.runs), *drift_cells(r)] for r in table.rows]
+    return [[f"{r.time:g}", str(r.runs), *r.cells()] for r in table.rows]
 
 
 def assert_self_contained(text: str, page: Page) -> None:
@@ -186,7 +186,7 @@ def test_compare_report_has_every_mode(compared):
     # The overview's table per mode, then again in each mode's own section.
     for mode in MODES:
         rows = [
-            [f"{r['time']:g}", str(r["runs"]), *drift_cells(DriftRow(**r))]
+            [f"{r['time']:g}", str(r["runs"]), *DriftRow(**r).cells()]
             for r in figure6["modes"][mode]["rows"]
         ]
         assert tables[mode] == rows, mode

@@ -115,7 +115,9 @@ class DriftTable:
         return "\n".join(lines) + "\n"
 
 
-def _mean_sd(values: list[float]) -> tuple[float | None, float | None]:
+def mean_sd(values: Sequence[float]) -> tuple[float | None, float | None]:
+    """Mean and sample SD over runs (SD 0 for one run; None for none), as Figure 6 states
+    them."""
     if not values:
         return None, None
     a = np.asarray(values)
@@ -139,8 +141,8 @@ def drift_table(
     rows = []
     for k, t in enumerate(times):
         values = [r[k] for r in per_run if r[k] is not None]
-        tm, ts = _mean_sd([v[0] for v in values])
-        ym, ys = _mean_sd([v[1] for v in values])
+        tm, ts = mean_sd([v[0] for v in values])
+        ym, ys = mean_sd([v[1] for v in values])
         rows.append(DriftRow(float(t), len(values), tm, ts, ym, ys))
     run_names = list(names) if names else [f"run{i + 1}" for i in range(len(runs))]
     return DriftTable(rows, align_seconds, run_names)
