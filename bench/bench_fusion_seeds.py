@@ -11,6 +11,12 @@ Per seed: the fused (final) ATE against the VO's, and their ratio; over the seed
 Figure-6 table of the IMU alone, the VO and the fused (mean over seeds), and, per variant, the
 three from the lowest error to the highest at each time (what ``iloco compare --seeds``
 prints, in a minute instead of ten).
+
+Beside them, a diagnostic no real run can have: ``vo@capture``, the same VO poses stamped with
+the frames' true capture times (the simulator's reference) instead of the app's send times.
+The app stamps video tens of ms late and a VO alone cannot know by how much, so its poses lag
+the reference; in a turn at 35 deg/s, 28 ms of lag is 1 deg of heading. This row shows how
+much of the VO's error is that lag, and how the fusion compares with a VO that had none.
 Each ``--variant NAME=KEY=VALUE[,KEY=VALUE...]`` is a config overlay (dotted keys of
 :class:`iloco.config.SlamConfig`), replayed beside the defaults.
 
@@ -108,6 +114,17 @@ def imu_only(session: SessionReader) -> Trajectory:
     return odometry.trajectory()
 
 
+def capture_stamped(reference: Trajectory, vo: Trajectory) -> Trajectory:
+    """The VO's poses at the frames' capture times (the simulator's reference has one pose
+    per frame, in capture order, as the VO has one estimate per frame)."""
+    if len(vo.timestamps) != len(reference.timestamps):
+        raise ValueError(
+            f"{len(vo.timestamps)} VO poses for {len(reference.timestamps)} frames: "
+            "cannot pair them by order"
+        )
+    return Trajectory(reference.timestamps.copy(), vo.poses.copy(), {"stamps": "capture"})
+
+
 def replay(session: SessionReader, vo: RecordedVo, config: SlamConfig) -> tuple[Slam, float]:
     slam = Slam(config, metadata=session.metadata, front_end=vo)
     start = time.perf_counter()
@@ -150,23 +167,29 @@ def main() -> None:
     refs = {s: sessions[s].reference() for s in seeds}
     vo_ate = {s: _ate(refs[s], vos[s].trajectory()) for s in seeds}
     vo_table = drift_table([(refs[s], vos[s].trajectory()) for s in seeds])
+    at_capture = {s: capture_stamped(refs[s], vos[s].trajectory()) for s in seeds}
+    capture_ate = {s: _ate(refs[s], at_capture[s]) for s in seeds}
+    capture_table = drift_table([(refs[s], at_capture[s]) for s in seeds])
     imu_table = drift_table([(refs[s], imu_only(sessions[s])) for s in seeds])
     results: dict = {"seeds": seeds, "duration_s": args.duration, "variants": {}}
     results["gyro_residual"] = args.gyro_residual
     results["vo"] = {"ate_m": vo_ate, "figure6": vo_table.as_dict()}
     results["imu"] = {"figure6": imu_table.as_dict()}
+    results["vo@capture"] = {"ate_m": capture_ate, "figure6": capture_table.as_dict()}
     table = Table(title=f"{args.scenario} {args.duration:g} s, app stamps, seeds {args.seeds}")
-    for col in ("variant", "fused / VO ATE per seed (cm)", "ratio mean / max", "replay s"):
+    columns = ("fused / VO ATE per seed (cm)", "ratio mean / max", "vs vo@capture", "replay s")
+    for col in ("variant", *columns):
         table.add_column(col)
     for name, data in variants.items():
         config = load_config(overrides=data)
-        runs, ratios, cells, wall = [], {}, [], 0.0
+        runs, ratios, capture_ratios, cells, wall = [], {}, {}, [], 0.0
         for s in seeds:
             slam, seconds = replay(sessions[s], vos[s], config)
             wall += seconds
             final = slam.final_trajectory()
             ate = _ate(refs[s], final)
             ratios[s] = ate / vo_ate[s]
+            capture_ratios[s] = ate / capture_ate[s]
             cells.append(f"{100 * ate:.2f}/{100 * vo_ate[s]:.2f}")
             runs.append((refs[s], final))
         fused = drift_table(runs)
@@ -182,19 +205,29 @@ def main() -> None:
         results["variants"][name] = {
             "overlay": data,
             "ratio": ratios,
+            "ratio_vs_vo_at_capture": capture_ratios,
             "figure6": fused.as_dict(),
             "fused_lower_than_vo": lower,
             "order": error_order({"imu": imu_table, "vo": vo_table, "fused": fused}),
+            "order_vs_vo_at_capture": error_order(
+                {"imu": imu_table, "vo@capture": capture_table, "fused": fused}
+            ),
             "replay_s": wall,
         }
-        r = list(ratios.values())
-        table.add_row(name, " ".join(cells), f"{np.mean(r):.2f} / {max(r):.2f}", f"{wall:.0f}")
+        r, c = list(ratios.values()), list(capture_ratios.values())
+        table.add_row(
+            name,
+            " ".join(cells),
+            f"{np.mean(r):.2f} / {max(r):.2f}",
+            f"{np.mean(c):.2f} / {max(c):.2f}",
+            f"{wall:.0f}",
+        )
     console.print(table)
     figure6 = Table(title="Figure 6, mean over the seeds: translation cm / yaw deg")
     figure6.add_column("")
     for t in DEFAULT_TIMES:
         figure6.add_column(f"{t:g} s", justify="right")
-    for label, t in (("imu", imu_table), ("vo", vo_table)):
+    for label, t in (("imu", imu_table), ("vo", vo_table), ("vo@capture", capture_table)):
         figure6.add_row(
             label,
             *(f"{100 * r.translation_mean:.2f}/{r.yaw_mean_deg:.2f}" for r in t.rows if r.runs),
@@ -211,6 +244,11 @@ def main() -> None:
             for o in v["order"]
         ]
         console.print(f"{name}, lowest to highest (translation, yaw): " + "; ".join(cells))
+        cells = [
+            f"{o['time']:g} s: {'<'.join(o['translation'])}, {'<'.join(o['yaw'])}"
+            for o in v["order_vs_vo_at_capture"]
+        ]
+        console.print(f"{name}, against vo@capture: " + "; ".join(cells))
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "fusion_seeds.json"
     path.write_text(json.dumps(results, indent=2, default=str) + "\n")
