@@ -209,3 +209,25 @@ def test_real_phone_first_seconds_are_sane(shared_data, imu):
     first = run.elapsed <= 2.0
     assert np.max(run.translation[first]) < 0.3
     assert np.max(np.abs(run.yaw_deg[run.elapsed <= 10.0])) < 3.0
+
+
+def test_real_corrected_rate_keeps_heading_within_a_degree(shared_data):
+    """What the iLoco app streams (CoreMotion's bias-corrected rotationRate and
+    userAcceleration, ios_logger's MotARH.txt), integrated alone: its heading stays within
+    1 deg of ARKit's at 10, 20, 30 and 40 s (measured 0.12 / 0.39 / 0.38 / 0.76 deg), far less
+    than its position (metres after 10 s). This is why an IMU alone is not the worst in yaw
+    against a VO whose video is stamped at send time (1 deg at 10 s in a turn: see
+    ``bench/bench_fusion_seeds.py``'s ``vo@capture``)."""
+    from iloco.eval.drift import error_over_time, errors_at_times
+    from iloco.sources.registry import open_source
+
+    src = open_source(shared_data("iphone-arkit-imu-44s"), imu="fused")
+    odo = ImuOdometry()
+    for s in src.imu_samples():
+        odo.process(s)
+    run = error_over_time(src.reference(), odo.trajectory(), up=(0.0, 1.0, 0.0))
+    cells = errors_at_times(run, (10.0, 20.0, 30.0, 40.0))
+    assert all(c is not None for c in cells)
+    translation, yaw = np.array(cells).T
+    assert np.all(yaw < 1.0), yaw
+    assert translation[0] > 0.5, translation  # the position, by contrast, is metres off
