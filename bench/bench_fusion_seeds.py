@@ -15,8 +15,9 @@ prints, in a minute instead of ten).
 Beside them, a diagnostic no real run can have: ``vo@capture``, the same VO poses stamped with
 the frames' true capture times (the simulator's reference) instead of the app's send times.
 The app stamps video tens of ms late and a VO alone cannot know by how much, so its poses lag
-the reference; in a turn at 35 deg/s, 28 ms of lag is 1 deg of heading. This row shows how
+the reference; in a turn at 30 deg/s, 30 ms of lag is 0.9 deg of heading. This row shows how
 much of the VO's error is that lag, and how the fusion compares with a VO that had none.
+
 Each ``--variant NAME=KEY=VALUE[,KEY=VALUE...]`` is a config overlay (dotted keys of
 :class:`iloco.config.SlamConfig`), replayed beside the defaults.
 
