@@ -166,9 +166,10 @@ def main() -> None:
     }
     vos = {s: recorded_vo(sessions[s]) for s in seeds}
     refs = {s: sessions[s].reference() for s in seeds}
-    vo_ate = {s: _ate(refs[s], vos[s].trajectory()) for s in seeds}
-    vo_table = drift_table([(refs[s], vos[s].trajectory()) for s in seeds])
-    at_capture = {s: capture_stamped(refs[s], vos[s].trajectory()) for s in seeds}
+    vo_runs = {s: vos[s].trajectory() for s in seeds}
+    vo_ate = {s: _ate(refs[s], vo_runs[s]) for s in seeds}
+    vo_table = drift_table([(refs[s], vo_runs[s]) for s in seeds])
+    at_capture = {s: capture_stamped(refs[s], vo_runs[s]) for s in seeds}
     capture_ate = {s: _ate(refs[s], at_capture[s]) for s in seeds}
     capture_table = drift_table([(refs[s], at_capture[s]) for s in seeds])
     imu_table = drift_table([(refs[s], imu_only(sessions[s])) for s in seeds])
@@ -181,6 +182,7 @@ def main() -> None:
     columns = ("fused / VO ATE per seed (cm)", "ratio mean / max", "vs vo@capture", "replay s")
     for col in ("variant", *columns):
         table.add_column(col)
+    fused_tables = {}
     for name, data in variants.items():
         config = load_config(overrides=data)
         runs, ratios, capture_ratios, cells, wall = [], {}, {}, [], 0.0
@@ -193,7 +195,7 @@ def main() -> None:
             capture_ratios[s] = ate / capture_ate[s]
             cells.append(f"{100 * ate:.2f}/{100 * vo_ate[s]:.2f}")
             runs.append((refs[s], final))
-        fused = drift_table(runs)
+        fused = fused_tables[name] = drift_table(runs)
         lower = [
             {
                 "time": f.time,
@@ -228,28 +230,23 @@ def main() -> None:
     figure6.add_column("")
     for t in DEFAULT_TIMES:
         figure6.add_column(f"{t:g} s", justify="right")
-    for label, t in (("imu", imu_table), ("vo", vo_table), ("vo@capture", capture_table)):
+    baselines = {"imu": imu_table, "vo": vo_table, "vo@capture": capture_table}
+    for label, t in {**baselines, **fused_tables}.items():
         figure6.add_row(
             label,
             *(f"{100 * r.translation_mean:.2f}/{r.yaw_mean_deg:.2f}" for r in t.rows if r.runs),
         )
-    for name, v in results["variants"].items():
-        rows = [r for r in v["figure6"]["rows"] if r["runs"]]
-        figure6.add_row(
-            name, *(f"{100 * r['translation_mean']:.2f}/{r['yaw_mean_deg']:.2f}" for r in rows)
-        )
     console.print(figure6)
     for name, v in results["variants"].items():
-        cells = [
-            f"{o['time']:g} s: {'<'.join(o['translation'])}, {'<'.join(o['yaw'])}"
-            for o in v["order"]
-        ]
-        console.print(f"{name}, lowest to highest (translation, yaw): " + "; ".join(cells))
-        cells = [
-            f"{o['time']:g} s: {'<'.join(o['translation'])}, {'<'.join(o['yaw'])}"
-            for o in v["order_vs_vo_at_capture"]
-        ]
-        console.print(f"{name}, against vo@capture: " + "; ".join(cells))
+        for key, label in (
+            ("order", "lowest to highest (translation, yaw)"),
+            ("order_vs_vo_at_capture", "against vo@capture"),
+        ):
+            cells = [
+                f"{o['time']:g} s: {'<'.join(o['translation'])}, {'<'.join(o['yaw'])}"
+                for o in v[key]
+            ]
+            console.print(f"{name}, {label}: " + "; ".join(cells))
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "fusion_seeds.json"
     path.write_text(json.dumps(results, indent=2, default=str) + "\n")
