@@ -29,7 +29,10 @@ _UP_AXES = {
 
 
 def _fail(message: str) -> None:
-    err_console.print(f"[bold red]error:[/] {message}")
+    from rich.markup import escape
+
+    # Escaped: a fix such as pip install 'iloco[viewer]' must print as written.
+    err_console.print(f"[bold red]error:[/] {escape(message)}")
     raise typer.Exit(code=2)
 
 
@@ -332,21 +335,31 @@ def simulate_command(
     )
 
 
-def _sink_factory(viewer: str | None, publish: list[str]):
+_OUTPUT_HOST_HELP = (
+    "Interface the viewer and publishers listen on (web viewer, its gRPC relay, Foxglove, "
+    "JSON lines): 127.0.0.1 unless asked, 0.0.0.0 for every interface."
+)
+
+
+def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "127.0.0.1"):
     """What ``--viewer`` / ``--publish`` ask for, as a function giving fresh sinks (None when
-    neither is given); they come from ``iloco.sinks_factory`` where it is installed."""
+    neither is given) that prints where each server can be reached."""
     if not viewer and not publish:
         return None
-    try:
-        from iloco.sinks_factory import make_sinks
-    except ImportError:
-        _fail("--viewer and --publish need the viewers and publishers (iloco.sinks_factory)")
+    from iloco.sinks_factory import addresses, exposure_warning, make_sinks
+
+    warning = exposure_warning(output_host)
 
     def make() -> list:
         try:
-            return make_sinks(viewer, list(publish))
+            sinks = make_sinks(viewer, list(publish), host=output_host)
         except (ImportError, ValueError, OSError) as err:
             _fail(str(err))
+        for line in addresses(sinks):
+            console.print(line, highlight=False, soft_wrap=True)
+        if warning:
+            console.print(f"[yellow]{warning}[/]")
+        return sinks
 
     return make
 
@@ -372,8 +385,9 @@ def run_command(
         None, "--viewer", help="Stream the run to rerun: web, native or rrd:FILE (comma-separated)."
     ),
     publish: list[str] = typer.Option(
-        [], "--publish", help="Publish poses for other programs (foxglove, jsonl; repeatable)."
+        [], "--publish", help="Publish poses for other programs: foxglove, jsonl (or both: a,b)."
     ),
+    output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -398,7 +412,7 @@ def run_command(
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     slam_config = _load_slam_config(config)
-    make_sinks = _sink_factory(viewer, publish)
+    make_sinks = _sink_factory(viewer, publish, output_host)
     try:
         src = open_source(source, **_loader_options(option))
     except SourceError as err:
@@ -441,7 +455,10 @@ def _keep_web_viewer() -> None:
     """The web viewer lives in this process: keep it up until the user is done looking."""
     import time
 
-    console.print("the rerun web viewer stays up until Ctrl-C")
+    from iloco.viz.rerun_sink import web_viewer_pages
+
+    pages = ", ".join(web_viewer_pages())
+    console.print(f"the rerun web viewer stays up until Ctrl-C: {pages}", highlight=False)
     try:
         while True:
             time.sleep(1.0)
@@ -681,8 +698,9 @@ def serve_command(
         None, "--viewer", help="Stream each session to rerun: web, native or rrd:FILE."
     ),
     publish: list[str] = typer.Option(
-        [], "--publish", help="Publish poses for other programs (foxglove, jsonl; repeatable)."
+        [], "--publish", help="Publish poses for other programs: foxglove, jsonl (or both: a,b)."
     ),
+    output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
 ) -> None:
     """Receive the iLoco app's streams, run the SLAM on them live, and record each session.
 
@@ -718,7 +736,7 @@ def serve_command(
     if mode != "record" and mode not in FRONT_ENDS:
         _fail(f"--mode must be record or one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     slam_config = _load_slam_config(config)
-    make_sinks = _sink_factory(viewer, publish)
+    make_sinks = _sink_factory(viewer, publish, output_host)
     server_config = ServerConfig(
         host=host,
         video_port=video_port,
@@ -824,8 +842,9 @@ def demo_command(
         None, "--viewer", help="Stream the demo to rerun: web, native or rrd:FILE."
     ),
     publish: list[str] = typer.Option(
-        [], "--publish", help="Publish poses for other programs (foxglove, jsonl; repeatable)."
+        [], "--publish", help="Publish poses for other programs: foxglove, jsonl (or both: a,b)."
     ),
+    output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
 ) -> None:
     """The built-in default job: the whole live phone path, with no phone and no download.
 
@@ -849,7 +868,7 @@ def demo_command(
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     if duration <= 0 or speed <= 0:
         _fail("--duration and --speed must be > 0")
-    make_sinks = _sink_factory(viewer, publish)
+    make_sinks = _sink_factory(viewer, publish, output_host)
     console.print(
         "[bold]iloco demo[/]: simulated phone -> loopback TCP -> stream server (recording) -> "
         f"live {mode} SLAM -> accuracy against the ground truth"
@@ -943,6 +962,58 @@ def report_command(
     except OSError as err:
         _fail(f"cannot write the report: {err}")
     console.print(f"report: {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+@app.command("doctor")
+def doctor_command(
+    json_out: bool = typer.Option(False, "--json", help="Print the checks as JSON, for scripts."),
+) -> None:
+    """What this install has and lacks, with the command that mends each gap.
+
+    Python, iloco and every dependency (inside the tested bounds?), the extras (viewer,
+    publish, dense) and the system libraries they load, the numba and simulation caches, this
+    computer's LAN addresses and whether the phone's ports are free. Exits 1 when a required
+    part is missing.
+
+    **Examples**
+
+    - `iloco doctor`
+    - `iloco doctor --json > doctor.json`
+    """
+    from iloco.doctor import diagnose
+
+    result = diagnose()
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        _print_doctor(result)
+    if not result["ok"]:
+        raise typer.Exit(code=1)
+
+
+def _print_doctor(result: dict) -> None:
+    from rich.markup import escape
+    from rich.table import Table
+
+    colours = {"ok": "green", "warn": "yellow", "missing": "bold red", "info": "cyan"}
+    table = Table(title="iloco doctor", show_lines=False, expand=True)
+    table.add_column("check", overflow="fold", ratio=1)
+    table.add_column("status", no_wrap=True)
+    table.add_column("detail, and the fix", overflow="fold", ratio=3)
+    section = None
+    for row in result["checks"]:
+        if row["section"] != section:
+            section = row["section"]
+            table.add_section()
+            table.add_row(f"[bold]{escape(section)}[/]", "", "")
+        detail = escape(row["detail"])
+        if row["fix"]:
+            detail += f"\n[bold]fix:[/] {escape(row['fix'])}"
+        status = f"[{colours[row['status']]}]{row['status']}[/]"
+        table.add_row("  " + escape(row["name"]), status, detail)
+    console.print(table)
+    ok = result["ok"]
+    console.print("all required parts are there" if ok else "[bold red]a required part is missing")
 
 
 def main() -> None:

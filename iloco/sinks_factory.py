@@ -25,7 +25,7 @@ def make_sinks(
     ``viewer``: None, ``"web"`` (rerun's web viewer on localhost), ``"native"`` (spawns the rerun
     viewer), ``"rrd:PATH"`` (a saved recording), or several comma-separated.
     ``publish``: ``"foxglove"`` (WebSocket, default port 8765) and/or ``"jsonl"`` (JSON-lines
-    over TCP, default port 8766).
+    over TCP, default port 8766), repeated or comma-separated.
     ``options``: ``host`` (for every server; 127.0.0.1 unless asked), ``foxglove_port``,
     ``jsonl_port``, ``rerun_grpc_port``, ``rerun_web_port``, ``open_browser``, and any
     ``rerun_*`` / ``foxglove_*`` / ``jsonl_*`` keyword of the sink's constructor.
@@ -45,6 +45,7 @@ def make_sinks(
 
 def _make(sinks: list[Sink], viewer: str | None, publish: list[str] | None, options: dict) -> None:
     host = options.get("host") or "127.0.0.1"
+    publish = [name.strip() for item in publish or [] for name in item.split(",") if name.strip()]
     unknown = [p for p in publish or [] if p not in PUBLISHERS]
     if unknown:
         raise ValueError(f"unknown --publish {', '.join(unknown)}: choose from {PUBLISHERS}")
@@ -66,3 +67,32 @@ def _make(sinks: list[Sink], viewer: str | None, publish: list[str] | None, opti
 
             kwargs = _pick(options, "jsonl")
             sinks.append(JsonLinesSink(host=host, **kwargs))
+
+
+def addresses(sinks: list[Sink]) -> list[str]:
+    """Where to open or connect to each server among ``sinks``, one line each, for the user."""
+    lines = []
+    for sink in sinks:
+        name = type(sink).__name__
+        if name == "RerunSink" and getattr(sink, "page", None):
+            lines.append(f"rerun web viewer: {sink.page}")
+        elif name == "FoxgloveSink":
+            lines.append(f"Foxglove WebSocket: ws://{sink.host}:{sink.port}")
+        elif name == "JsonLinesSink":
+            lines.append(f"JSON-lines poses: tcp://{sink.server.host}:{sink.server.port}")
+    return lines
+
+
+def exposure_warning(host: str) -> str | None:
+    """The warning every user must see when the output servers listen beyond this computer."""
+    import ipaddress
+
+    try:
+        if host == "localhost" or ipaddress.ip_address(host).is_loopback:
+            return None
+    except ValueError:  # a host name: it may well reach beyond this computer
+        pass
+    return (
+        f"Warning: the viewer and publishers listen on {host} with no authentication: anyone "
+        "who can reach this computer there can watch the session."
+    )

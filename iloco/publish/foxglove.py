@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from iloco.geometry import quat_from_rotation
+from iloco.optional import require
 from iloco.publish.common import (
     LatestWorker,
     Throttle,
@@ -45,13 +46,7 @@ DEFAULT_PORT = 8765
 
 
 def _require_foxglove():
-    try:
-        import foxglove
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "--publish foxglove needs foxglove-sdk: pip install 'iloco[publish]'"
-        ) from err
-    return foxglove
+    return require("publish", "--publish foxglove")
 
 
 class FoxgloveSink:

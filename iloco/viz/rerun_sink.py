@@ -23,9 +23,10 @@ latest picture when it falls behind: the hot loop pays for a pose and a few scal
 The segmented online path keeps the cost of a log bounded: a single growing line strip would
 be sent whole each time, O(N) per log and O(N^2) in the viewer's memory.
 
-Targets: ``"web"`` (a gRPC server bound to 127.0.0.1 plus rerun's web viewer page on
-``http://localhost:9090``), ``"native"`` (spawns the ``rerun`` viewer and streams to it),
-``"rrd:PATH"`` (a file, readable with ``rerun PATH``); several at once, as a list.
+Targets: ``"web"`` (rerun's relay, a gRPC server, plus its web viewer page on
+``http://localhost:9090``, both bound to 127.0.0.1 unless ``host`` says otherwise),
+``"native"`` (spawns the ``rerun`` viewer and streams to it), ``"rrd:PATH"`` (a file, readable
+with ``rerun PATH``); several at once, as a list.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from iloco.optional import require
 from iloco.publish.common import (
     LatestWorker,
     Throttle,
@@ -61,11 +63,7 @@ FINAL_COLOUR = (60, 140, 255)
 
 
 def _require_rerun():
-    try:
-        import rerun
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("--viewer needs rerun-sdk: pip install 'iloco[viewer]'") from err
-    return rerun
+    return require("viewer", "--viewer")
 
 
 def parse_targets(targets: str | list[str]) -> list[str]:
@@ -102,13 +100,17 @@ def blueprint(rr):
     )
 
 
-#: The process's web viewer: (host, gRPC port) -> (hub recording, its URL). One per process,
+#: The process's web viewer: (host, gRPC port) -> (hub recording, its URL, the viewer's page).
+#: One per process,
 #: so that every run (``iloco serve`` makes one per phone session) shows in the same viewer.
-_HUBS: dict[tuple[str, int], tuple[object, str]] = {}
+_HUBS: dict[tuple[str, int], tuple[object, str, str]] = {}
 
 
-def web_hub(rr, host: str, grpc_port: int, web_port: int, open_browser: bool, memory: str) -> str:
-    """The URL of this process's rerun gRPC server (started, with the web viewer, once).
+def web_hub(
+    rr, host: str, grpc_port: int, web_port: int, open_browser: bool, memory: str
+) -> tuple[str, str]:
+    """The URL of this process's rerun relay (started, with the web viewer, once), and the
+    viewer's page.
 
     The server belongs to a recording that logs nothing (rerun ties a server to a recording);
     each run's own recording streams to it as a client, so a run that ends leaves its data in
@@ -118,13 +120,38 @@ def web_hub(rr, host: str, grpc_port: int, web_port: int, open_browser: bool, me
     key = (host, int(grpc_port))
     if key not in _HUBS:
         hub = rr.RecordingStream("iloco-viewer-hub", send_properties=False)
-        server = rr.GrpcServerSink(bind_ip=host, port=grpc_port, server_memory_limit=memory)
+        server = rr.RelayServerSink(bind_ip=host, port=grpc_port, server_memory_limit=memory)
         hub.set_sinks(server)
         url = server.uri
-        rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=url)
-        log.info("rerun web viewer: http://localhost:%d/?url=%s", web_port, url)
-        _HUBS[key] = (hub, url)
-    return _HUBS[key][1]
+        rr.serve_web_viewer(
+            bind_ip=host, web_port=web_port, open_browser=open_browser, connect_to=url
+        )
+        page = viewer_page(host, web_port, url)
+        log.info("rerun web viewer: %s", page)
+        _HUBS[key] = (hub, url, page)
+    return _HUBS[key][1], _HUBS[key][2]
+
+
+def viewer_page(host: str, web_port: int, url: str) -> str:
+    """The address to open in a browser: the web viewer's page, told where its data are.
+
+    A server bound to every interface (0.0.0.0) is shown at this computer's first LAN address,
+    which another machine can open; the relay URL in the page is rewritten to match.
+    """
+    shown = host
+    if host in ("127.0.0.1", "localhost"):
+        shown = "localhost"
+    elif host in ("0.0.0.0", ""):
+        from iloco.phone.lan import lan_addresses
+
+        shown = (lan_addresses() or ["localhost"])[0]
+        url = url.replace("0.0.0.0", shown)
+    return f"http://{shown}:{web_port}/?url={url}"
+
+
+def web_viewer_pages() -> list[str]:
+    """The pages of the web viewers this process serves."""
+    return [page for _, _, page in _HUBS.values()]
 
 
 def _free_port(host: str, port: int) -> int:
@@ -169,6 +196,8 @@ class RerunSink:
         self.targets = parse_targets(targets)
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
         self.url: str | None = None
+        #: The web viewer's page to open in a browser (None without the ``web`` target).
+        self.page: str | None = None
         self._connect(host, grpc_port, web_port, open_browser, server_memory_limit)
         self.image_width, self.jpeg_quality = int(image_width), int(jpeg_quality)
         self.segment_length = max(2, int(segment_length))
@@ -217,11 +246,13 @@ class RerunSink:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 sinks.append(rr.FileSink(str(path)))
             elif target == "web":
-                self.url = web_hub(rr, host, grpc_port, web_port, open_browser, memory_limit)
+                self.url, self.page = web_hub(
+                    rr, host, grpc_port, web_port, open_browser, memory_limit
+                )
                 sinks.append(rr.GrpcSink(self.url))
             elif target == "native":
                 rr.spawn(port=grpc_port, connect=False, server_memory_limit=memory_limit)
-                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/proxy"))
+                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/relay"))
         self.rec.set_sinks(*sinks, default_blueprint=blueprint(rr))
 
     def _log_static(self) -> None:

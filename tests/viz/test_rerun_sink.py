@@ -192,7 +192,8 @@ def test_the_web_viewer_serves_on_localhost(tmp_path):
             s.bind(("127.0.0.1", 0))
             ports.append(s.getsockname()[1])
     sink = RerunSink(["web", f"rrd:{tmp_path / 'also.rrd'}"], grpc_port=ports[0], web_port=ports[1])
-    assert sink.url == f"rerun+http://127.0.0.1:{ports[0]}/proxy"
+    assert sink.url == f"rerun+http://127.0.0.1:{ports[0]}/relay"
+    assert sink.page == f"http://localhost:{ports[1]}/?url={sink.url}"
     assert _listening_address(ports[0]) == "127.0.0.1"  # the data stay on this machine
     page = urllib.request.urlopen(f"http://127.0.0.1:{ports[1]}/", timeout=10).read()
     assert b"<html" in page.lower() or b"<!doctype" in page.lower()

@@ -1,0 +1,137 @@
+"""``iloco doctor`` and the optional parts: each gap named with the command that mends it."""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import pytest
+from packaging.requirements import Requirement
+from typer.testing import CliRunner
+
+from iloco import doctor
+from iloco.cli import app
+from iloco.optional import EXTRAS, MissingPart, explain, require
+
+runner = CliRunner()
+
+
+def _rows(result: dict, section: str) -> dict[str, dict]:
+    return {r["name"]: r for r in result["checks"] if r["section"] == section}
+
+
+def test_doctor_json_on_this_machine_names_every_dependency_inside_its_bounds():
+    result = runner.invoke(app, ["doctor", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["ok"] is True
+    deps = _rows(report, "dependency")
+    # The package's own requirements, pydantic and packaging included (both imported by iloco).
+    for name in ("numpy", "gtsam", "opencv-python-headless", "pydantic", "packaging", "av"):
+        assert deps[name]["status"] == "ok", deps[name]
+    extras = _rows(report, "extra")
+    assert set(extras) == set(EXTRAS)
+    assert extras["viewer"]["status"] == "ok"  # the test extra installs rerun-sdk
+    network = _rows(report, "network")
+    assert {"port 25005", "port 13005", "LAN addresses"} <= set(network)
+
+
+def test_doctor_names_a_missing_shared_library_with_its_apt_line(monkeypatch):
+    def without_libusb(soname: str) -> bool:
+        return soname != "libusb-1.0.so.0"
+
+    monkeypatch.setattr(doctor, "load_shared_library", without_libusb)
+    monkeypatch.setattr(doctor.diagnose, "__defaults__", (without_libusb,))
+    result = runner.invoke(app, ["doctor", "--json"])
+    report = json.loads(result.output)
+    libs = _rows(report, "system library")
+    assert libs["libusb-1.0.so.0"]["detail"].startswith("not found")
+    assert libs["libusb-1.0.so.0"]["fix"] == "sudo apt-get install -y libusb-1.0-0"
+    assert libs["libGL.so.1"]["fix"] == ""  # what loads is not reported as missing
+    assert report["ok"] is True  # the dense extra is optional: the main job still runs
+
+
+def test_all_missing_libraries_of_an_extra_in_one_apt_line():
+    rows = doctor.extra_checks(load_library=lambda soname: False, version_of=lambda d: None)
+    combined = [r for r in rows if r.name == "all for dense"]
+    assert combined[0].fix == (
+        "sudo apt-get install -y libgl1 libegl1 libx11-6 libusb-1.0-0 libgomp1"
+    )
+
+
+def test_a_dependency_outside_its_bounds_or_missing_fails_the_doctor():
+    reqs = [Requirement("numpy>=1.26,<2.5"), Requirement("gtsam>=4.2,<4.4")]
+    versions = {"numpy": "3.0.0", "gtsam": None}
+    rows = {r.name: r for r in doctor.dependency_checks(reqs, versions.get)}
+    assert rows["numpy"].status == doctor.MISSING and rows["numpy"].required
+    assert "outside the tested bounds" in rows["numpy"].detail
+    assert rows["numpy"].fix == "pip install 'numpy<2.5,>=1.26'"
+    assert rows["gtsam"].status == doctor.MISSING and "not installed" in rows["gtsam"].detail
+
+
+def test_an_extra_outside_its_bounds_is_a_warning_not_a_failure():
+    reqs = [Requirement('rerun-sdk>=0.47,<0.48; extra == "viewer"')]
+    rows = doctor.dependency_checks(reqs, {"rerun-sdk": "0.49.0"}.get)
+    assert rows[0].status == doctor.WARN and not rows[0].required
+    assert rows[0].section == "extra viewer"
+
+
+def test_the_doctor_fails_when_a_required_dependency_is_missing(monkeypatch):
+    real = doctor._installed_version
+    monkeypatch.setattr(doctor, "_installed_version", lambda d: None if d == "gtsam" else real(d))
+    monkeypatch.setattr(doctor.dependency_checks, "__defaults__", (None, doctor._installed_version))
+    result = runner.invoke(app, ["doctor", "--json"])
+    assert result.exit_code == 1
+    gtsam = _rows(json.loads(result.output), "dependency")["gtsam"]
+    assert gtsam["status"] == "missing" and gtsam["fix"]
+
+
+def test_a_taken_phone_port_is_reported():
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        rows = {r.name: r for r in doctor.network_checks(ports=(port,))}
+    assert rows[f"port {port}"].status == doctor.WARN
+    assert "in use" in rows[f"port {port}"].detail
+
+
+def test_a_missing_system_library_names_the_apt_line():
+    err = OSError("libusb-1.0.so.0: cannot open shared object file: No such file or directory")
+    message = explain(EXTRAS["dense"], err)
+    assert "libusb-1.0.so.0" in message
+    assert "sudo apt-get install -y libusb-1.0-0" in message
+
+
+def test_a_missing_extra_names_the_pip_line(monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_rerun(name, *args, **kwargs):
+        if name == "rerun" or name.startswith("rerun."):
+            raise ModuleNotFoundError("No module named 'rerun'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.delitem(__import__("sys").modules, "rerun", raising=False)
+    monkeypatch.setattr(builtins, "__import__", no_rerun)
+    with pytest.raises(MissingPart, match=r"pip install 'iloco\[viewer\]'"):
+        require("viewer", "--viewer")
+
+
+def test_the_cli_reports_a_missing_extra_without_a_traceback(monkeypatch, capsys):
+    import typer
+
+    import iloco.viz.rerun_sink as rerun_sink
+    from iloco import cli
+
+    def missing(*args, **kwargs):
+        raise MissingPart("--viewer needs rerun-sdk: pip install 'iloco[viewer]'")
+
+    monkeypatch.setattr(rerun_sink, "_require_rerun", missing)
+    make_sinks = cli._sink_factory("web", [])  # what run, serve and demo call
+    with pytest.raises(typer.Exit) as exit_info:
+        make_sinks()
+    assert exit_info.value.exit_code == 2
+    err = capsys.readouterr().err
+    assert "pip install 'iloco[viewer]'" in err and "Traceback" not in err
