@@ -124,7 +124,7 @@ def _foxglove_client(sink, stop: threading.Event) -> threading.Thread:
             while not stop.is_set():
                 try:
                     await asyncio.wait_for(ws.recv(), 0.2)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     continue
                 except Exception:
                     return

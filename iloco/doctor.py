@@ -260,8 +260,8 @@ def diagnose(load_library: Callable[[str], bool] = load_shared_library) -> dict:
         Check(
             "python",
             "python",
-            OK if sys.version_info[:2] in ((3, 10), (3, 11)) else WARN,
-            f"{platform.python_version()} ({sys.executable}); tested: 3.10, 3.11",
+            OK if sys.version_info[:2] in ((3, 11), (3, 12)) else WARN,
+            f"{platform.python_version()} ({sys.executable}); tested: 3.11, 3.12",
         ),
         Check("python", "iloco", OK, __version__),
         *dependency_checks(),

@@ -75,7 +75,7 @@ class Client(threading.Thread):
             while not self.stop.is_set():
                 try:
                     data = await asyncio.wait_for(ws.recv(), 0.2)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     continue
                 if isinstance(data, str) or data[0] != 1:  # 1: message data
                     continue
