@@ -104,19 +104,19 @@ def test_a_missing_system_library_names_the_apt_line():
 
 
 def test_a_missing_extra_names_the_pip_line(monkeypatch):
-    import builtins
+    import iloco.optional
 
-    real_import = builtins.__import__
+    real = iloco.optional.importlib.import_module
 
-    def no_rerun(name, *args, **kwargs):
-        if name == "rerun" or name.startswith("rerun."):
-            raise ModuleNotFoundError("No module named 'rerun'")
-        return real_import(name, *args, **kwargs)
+    def without_rerun(name: str, *args):
+        if name == "rerun":
+            raise ModuleNotFoundError("No module named 'rerun'", name="rerun")
+        return real(name, *args)
 
-    monkeypatch.delitem(__import__("sys").modules, "rerun", raising=False)
-    monkeypatch.setattr(builtins, "__import__", no_rerun)
+    monkeypatch.setattr(iloco.optional.importlib, "import_module", without_rerun)
     with pytest.raises(MissingPart, match=r"pip install 'iloco\[viewer\]'"):
         require("viewer", "--viewer")
+    assert require("publish").__name__ == "foxglove"  # what is installed still loads
 
 
 def test_the_cli_reports_a_missing_extra_without_a_traceback(monkeypatch, capsys):
