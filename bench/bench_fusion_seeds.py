@@ -24,7 +24,7 @@ Each ``--variant NAME=KEY=VALUE[,KEY=VALUE...]`` is a config overlay (dotted key
 Prints a table and writes ``bench/results/fusion_seeds.json``.
 
     python bench/bench_fusion_seeds.py                          # seeds 0-4, 60 s, app stamps
-    python bench/bench_fusion_seeds.py --seeds 0,1 --gyro-residual
+    python bench/bench_fusion_seeds.py --seeds 0,1 --exact-gyro   # the kinder, exact gyro
     python bench/bench_fusion_seeds.py --variant no-anchors=smoother.vo_anchors=false
 """
 
@@ -144,7 +144,11 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2,3,4")
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--scenario", default="room-loop")
-    parser.add_argument("--gyro-residual", action="store_true", help="CoreMotion's residual")
+    parser.add_argument(
+        "--exact-gyro",
+        action="store_true",
+        help="rotationRate corrected exactly (the default keeps CoreMotion's measured residual)",
+    )
     parser.add_argument("--variant", action="append", default=[], help="NAME=KEY=VALUE,...")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
@@ -160,7 +164,7 @@ def main() -> None:
             duration=args.duration,
             timing="app",
             seed=s,
-            gyro_residual=args.gyro_residual,
+            gyro_residual=not args.exact_gyro,
         )
         for s in seeds
     }
@@ -174,7 +178,7 @@ def main() -> None:
     capture_table = drift_table([(refs[s], at_capture[s]) for s in seeds])
     imu_table = drift_table([(refs[s], imu_only(sessions[s])) for s in seeds])
     results: dict = {"seeds": seeds, "duration_s": args.duration, "variants": {}}
-    results["gyro_residual"] = args.gyro_residual
+    results["gyro_residual"] = not args.exact_gyro
     results["vo"] = {"ate_m": vo_ate, "figure6": vo_table.as_dict()}
     results["imu"] = {"figure6": imu_table.as_dict()}
     results["vo@capture"] = {"ate_m": capture_ate, "figure6": capture_table.as_dict()}

@@ -296,14 +296,24 @@ def simulate_command(
     stationary: float = typer.Option(
         1.5, "--stationary", help="Seconds standing still at the start (0: moving start)."
     ),
+    gyro_residual: bool = typer.Option(
+        True,
+        "--gyro-residual/--exact-gyro",
+        help="rotationRate with CoreMotion's measured residual bias (as a real phone), or an "
+        "exact correction.",
+    ),
 ) -> None:
     """Render a simulated LiDAR-iPhone session (colour, depth, IMU, ground truth) to MCAP.
+
+    The gyro is the app's bias-corrected rotationRate with the residual measured on a real
+    phone (`--exact-gyro`: corrected exactly, kinder than any phone); `iloco info` says which.
 
     **Examples**
 
     - `iloco simulate room-loop --duration 60 --out room.mcap`
     - `iloco simulate fast-turns --duration 20 --timing app --seed 3 --out fast.mcap`
     - `iloco simulate textureless --blackout 10:3 --out blind.mcap`
+    - `iloco simulate room-loop --exact-gyro --out kind.mcap`
     """
     from rich.progress import Progress
 
@@ -320,6 +330,7 @@ def simulate_command(
             colour_size=_parse_size(size, "--size"),
             depth_size=_parse_size(depth_size, "--depth-size"),
             stationary=stationary,
+            gyro_residual=gyro_residual,
         )
     except ValueError as err:
         _fail(str(err))
@@ -500,6 +511,10 @@ def compare_command(
     With several runs (several sources, or `--seeds`), each run's comparison goes to
     OUT/RUN/ and OUT/figure6.md the table as the paper defines it: mean ± SD over the runs.
 
+    Which of the Figure-6 clauses hold is printed and written (figure6.md, compare.json):
+    fused lowest and IMU-only highest in translation at every time; fused lowest in yaw from
+    20 s on; fused ATE at most 0.6x the VO's on the mean and no run above 0.85x.
+
     **Examples**
 
     - `iloco compare sim:room-loop -o duration=60 --out runs/compare`
@@ -594,6 +609,10 @@ def compare_command(
         _print_comparison(result, None if len(runs) == 1 else result.out_dir)
     if len(runs) > 1:
         _print_figure6(multi.tables, f"over {len(runs)} runs")
+    summary = multi.summary if len(runs) > 1 else next(iter(per_run.values())).summary
+    for clause in summary.get("figure6_clauses", []):
+        verdict = "[green]holds[/]" if clause["holds"] else "[bold red]does not hold[/]"
+        console.print(f"{clause['clause']}: {verdict} ({clause['detail']})", highlight=False)
     files = "figure6.md, figure6.json, compare.json"
     files += ", trajectories.png" if len(runs) == 1 else "; one folder per run"
     console.print(f"outputs in {out}/ ({files})")

@@ -107,8 +107,10 @@ def compare_modes(
         "up": list(up),
         "modes": {mode: _mode_summary(r) for mode, r in runs.items()},
     }
+    ate = {mode: {src.name: m["ate_rmse_m"]} for mode, m in summary["modes"].items()}
+    summary["figure6_clauses"] = figure6_clauses(tables, ate)
     (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    _write_figure6(out, src.name, times, tables)
+    _write_figure6(out, src.name, times, tables, summary["figure6_clauses"])
     plot_comparison(runs, out / "trajectories.png", up=up)
     return CompareResult(out, modes, runs, tables, summary)
 
@@ -152,13 +154,15 @@ def compare_runs(
         mean, sd = mean_sd(values)
         ate[mode] = {"mean": mean, "sd": sd, "runs": dict(zip(names, values, strict=True))}
     title = ", ".join(names)
+    clauses = figure6_clauses(tables, {mode: a["runs"] for mode, a in ate.items()})
     summary = {
         "runs": {name: r.summary for name, r in results.items()},
         "up": list(up),
         "ate_rmse_m": ate,
+        "figure6_clauses": clauses,
     }
     (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    _write_figure6(out, title, times, tables)
+    _write_figure6(out, title, times, tables, clauses)
     return MultiCompareResult(out, first.modes, results, tables, summary)
 
 
@@ -179,17 +183,93 @@ def error_order(tables: dict[str, DriftTable]) -> list[dict]:
     return order
 
 
+#: The Figure-6 clauses (the issue that restated them on a realistic phone): the yaw clause
+#: holds from this time on, and the fused ATE's largest ratio to the VO's, mean and per run.
+YAW_FROM_S = 20.0
+ATE_RATIO_MEAN, ATE_RATIO_EACH = 0.6, 0.85
+
+
+def figure6_clauses(tables: dict[str, DriftTable], ate: dict[str, dict[str, float]]) -> list[dict]:
+    """Which of the Figure-6 clauses hold, each with the figures that decide it.
+
+    - translation: the fusion lowest and the IMU alone highest at every time, on the mean;
+    - yaw: the fusion lowest from :data:`YAW_FROM_S` on, on the mean;
+    - ATE: the fusion's at most :data:`ATE_RATIO_MEAN` times the VO's on the mean over runs,
+      and no run above :data:`ATE_RATIO_EACH` times.
+
+    ``ate``: per mode, each run's ATE RMSE by run name. A clause whose modes were not
+    compared is left out.
+    """
+    clauses = []
+    order = [o for o in error_order(tables) if o["translation"]]
+    if {"fused", "imu"} <= set(tables) and len(tables) > 2 and order:
+        misses = [
+            o["time"]
+            for o in order
+            if o["translation"][0] != "fused" or o["translation"][-1] != "imu"
+        ]
+        clauses.append(
+            {
+                "clause": "translation: fused lowest and imu highest at every time (mean)",
+                "holds": not misses,
+                "detail": "every time" if not misses else f"not at {_times(misses)} s",
+            }
+        )
+    if "fused" in tables and len(tables) > 1:
+        later = [o for o in order if o["time"] >= YAW_FROM_S]
+        misses = [o["time"] for o in later if o["yaw"][0] != "fused"]
+        clauses.append(
+            {
+                "clause": f"yaw: fused lowest from {YAW_FROM_S:g} s on (mean)",
+                "holds": bool(later) and not misses,
+                "detail": (
+                    "no time from then on"
+                    if not later
+                    else "every time"
+                    if not misses
+                    else f"not at {_times(misses)} s"
+                ),
+            }
+        )
+    if {"fused", "vo"} <= set(ate):
+        ratios = {run: ate["fused"][run] / ate["vo"][run] for run in ate["fused"]}
+        mean_ratio = float(np.mean(list(ate["fused"].values())) / np.mean(list(ate["vo"].values())))
+        worst = max(ratios, key=ratios.get)
+        clauses.append(
+            {
+                "clause": (
+                    f"ATE: fused <= {ATE_RATIO_MEAN:g}x the VO on the mean, "
+                    f"no run above {ATE_RATIO_EACH:g}x"
+                ),
+                "holds": mean_ratio <= ATE_RATIO_MEAN and ratios[worst] <= ATE_RATIO_EACH,
+                "detail": f"mean {mean_ratio:.2f}x, highest {ratios[worst]:.2f}x ({worst})",
+                "ratios": ratios,
+                "mean_ratio": mean_ratio,
+            }
+        )
+    return clauses
+
+
+def _times(times: list[float]) -> str:
+    return ", ".join(f"{t:g}" for t in times)
+
+
 def _write_figure6(
-    out: Path, title: str, times: Sequence[float], tables: dict[str, DriftTable]
+    out: Path,
+    title: str,
+    times: Sequence[float],
+    tables: dict[str, DriftTable],
+    clauses: list[dict] | None = None,
 ) -> None:
     figure6 = {
         "source": title,
         "times": [float(t) for t in times],
         "modes": {mode: table.as_dict() for mode, table in tables.items()},
         "order": error_order(tables),
+        "clauses": clauses or [],
     }
     (out / "figure6.json").write_text(json.dumps(figure6, indent=2) + "\n")
-    (out / "figure6.md").write_text(figure6_markdown(title, tables))
+    (out / "figure6.md").write_text(figure6_markdown(title, tables, clauses))
 
 
 def _mode_summary(result: RunResult) -> dict:
@@ -216,9 +296,11 @@ def _finite(value: float | None) -> float | None:
     return None if value is None or not np.isfinite(value) else float(value)
 
 
-def figure6_markdown(source_name: str, tables: dict[str, DriftTable]) -> str:
+def figure6_markdown(
+    source_name: str, tables: dict[str, DriftTable], clauses: list[dict] | None = None
+) -> str:
     """One section per mode: the Figure-6 table (mean ± SD over runs), then per time the
-    modes from the lowest error to the highest."""
+    modes from the lowest error to the highest, then which of the clauses hold."""
     first = next(iter(tables.values()))
     runs = len(first.run_names)
     over = "one run per mode, so the SD is 0" if runs == 1 else f"{runs} runs per mode"
@@ -243,6 +325,13 @@ def figure6_markdown(source_name: str, tables: dict[str, DriftTable]) -> str:
         lines += [
             f"| {o['time']:g} | {' < '.join(o['translation'])} | {' < '.join(o['yaw'])} |"
             for o in order
+        ]
+        lines.append("")
+    if clauses:
+        lines += ["### the Figure-6 clauses", "", "| clause | holds | figures |", "|---|---|---|"]
+        lines += [
+            f"| {c['clause']} | {'yes' if c['holds'] else '**no**'} | {c['detail']} |"
+            for c in clauses
         ]
         lines.append("")
     return "\n".join(lines)

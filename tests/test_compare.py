@@ -165,3 +165,57 @@ def test_compare_seeds_runs_each_seed_of_a_simulated_source(tmp_path):
     assert ate["room-loop-seed3"] != ate["room-loop-seed4"]
     for name in ate:
         assert (out / name / "imu" / "trajectory.tum").exists()
+
+
+def _table(translation: list[float], yaw: list[float], times=(10.0, 20.0, 30.0)):
+    from iloco.eval.drift import DriftRow, DriftTable
+
+    rows = [DriftRow(t, 1, x, 0.0, y, 0.0) for t, x, y in zip(times, translation, yaw, strict=True)]
+    return DriftTable(rows, 2.0, ["run"])
+
+
+def test_figure6_clauses_hold_where_the_order_and_ratios_say_so():
+    from iloco.compare import figure6_clauses
+
+    tables = {
+        "imu": _table([0.3, 0.6, 0.9], [0.1, 0.2, 0.3]),
+        "vo": _table([0.02, 0.04, 0.06], [0.5, 0.9, 1.2]),
+        "fused": _table([0.01, 0.02, 0.03], [0.2, 0.1, 0.2]),  # yaw not lowest at 10 s only
+    }
+    ate = {"vo": {"s0": 0.10, "s1": 0.10}, "fused": {"s0": 0.05, "s1": 0.07}}
+    clauses = {c["clause"].split(":")[0]: c for c in figure6_clauses(tables, ate)}
+    assert clauses["translation"]["holds"] and clauses["yaw"]["holds"]
+    assert clauses["ATE"]["holds"]
+    assert clauses["ATE"]["mean_ratio"] == pytest.approx(0.6)
+    assert clauses["ATE"]["ratios"] == pytest.approx({"s0": 0.5, "s1": 0.7})
+
+
+def test_figure6_clauses_say_where_they_fail():
+    from iloco.compare import figure6_clauses
+
+    tables = {
+        "imu": _table([0.3, 0.6, 0.01], [0.1, 0.05, 0.3]),  # lowest at 30 s, yaw lowest at 20 s
+        "vo": _table([0.02, 0.04, 0.06], [0.5, 0.9, 1.2]),
+        "fused": _table([0.01, 0.02, 0.03], [0.2, 0.1, 0.2]),
+    }
+    ate = {"vo": {"s0": 0.10, "s1": 0.10}, "fused": {"s0": 0.04, "s1": 0.09}}
+    clauses = {c["clause"].split(":")[0]: c for c in figure6_clauses(tables, ate)}
+    assert not clauses["translation"]["holds"]
+    assert clauses["translation"]["detail"] == "not at 30 s"
+    assert not clauses["yaw"]["holds"] and clauses["yaw"]["detail"] == "not at 20 s"
+    # The mean (0.65x) and one run (0.9x) are both too high.
+    assert not clauses["ATE"]["holds"]
+    assert clauses["ATE"]["detail"] == "mean 0.65x, highest 0.90x (s1)"
+
+
+def test_compare_states_which_figure6_clauses_hold(compared):
+    _, out, output = compared
+    summary = json.loads((out / "compare.json").read_text())
+    clauses = summary["figure6_clauses"]
+    assert [c["clause"].split(":")[0] for c in clauses] == ["translation", "yaw", "ATE"]
+    ate = {m: summary["modes"][m]["ate_rmse_m"] for m in ("vo", "fused")}
+    assert clauses[2]["mean_ratio"] == pytest.approx(ate["fused"] / ate["vo"])
+    assert "### the Figure-6 clauses" in (out / "figure6.md").read_text()
+    assert json.loads((out / "figure6.json").read_text())["clauses"] == clauses
+    for c in clauses:
+        assert c["clause"] in output

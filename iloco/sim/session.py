@@ -54,8 +54,9 @@ class SimOptions:
     #: Session clock at the walk's t = 0, as a phone's seconds-since-boot would be.
     clock_origin: float = 100.0
     #: CoreMotion's rotationRate keeps the residual of its bias measured on a real phone
-    #: (:data:`iloco.sim.imu.COREMOTION_RESIDUAL`) instead of an exact correction.
-    gyro_residual: bool = False
+    #: (:data:`iloco.sim.imu.COREMOTION_RESIDUAL`), as a real phone's does; False: an exact
+    #: correction (kinder than any phone: the corrected gyro alone then holds heading).
+    gyro_residual: bool = True
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -69,6 +70,10 @@ class SimOptions:
         for start, length in self.blackouts:
             if length <= 0 or start < 0:
                 raise ValueError(f"blackout {start}:{length} must start >= 0 and last > 0 s")
+
+
+#: What a session's metadata says of its rotationRate (``gyro_model``), by ``gyro_residual``.
+GYRO_MODELS = {True: "coremotion-residual", False: "exact-correction"}
 
 
 @dataclass
@@ -195,6 +200,7 @@ def write_session(
     imu = synthesize_imu(
         plan.motion, 0.0, o.duration, rate=o.imu_rate, seed=o.seed, noise_model=noise
     )
+    plan.metadata["gyro_model"] = GYRO_MODELS[o.gyro_residual]
     if o.gyro_residual:
         plan.metadata["coremotion_rate_residual"] = {
             "offset_rad_s": noise.corrected_rate_offset,

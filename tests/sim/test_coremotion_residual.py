@@ -1,5 +1,5 @@
 """CoreMotion's bias-corrected rotationRate keeps a residual error, as a real iPhone's does:
-the simulator's ``gyro_residual`` option (off by default: the bias removed exactly).
+the simulator's ``gyro_residual`` option (on by default; off: the bias removed exactly).
 
 Figures (iloco.sim.imu's docstring): measured on the ios_logger recording against ARKit, a
 constant of ~5e-4 rad/s and a Gauss-Markov part of ~1.2e-3 rad/s with ~1 s correlation per
@@ -116,10 +116,11 @@ def test_a_session_with_the_residual_says_so_and_gets_its_imu_figures():
     from iloco.sim.session import SimOptions
     from iloco.sources.sim import cache_key
 
-    plain = SimOptions(duration=30.0, timing="app")
-    residual = SimOptions(duration=30.0, timing="app", gyro_residual=True)
+    plain = SimOptions(duration=30.0, timing="app", gyro_residual=False)
+    residual = SimOptions(duration=30.0, timing="app")
+    assert residual.gyro_residual  # the realistic phone is the default
     assert cache_key(plain) != cache_key(residual)
-    # Sessions cached before the option existed keep their key.
+    # Sessions cached before the option existed (all exact) keep their key.
     assert '"gyro_residual"' not in cache_key(plain)
     meta = {"source": "simulator", "coremotion_rate_residual": {"sigma_rad_s": 1.2e-3}}
     assert imu_params_for("auto", meta) is SIM_PHONE_RESIDUAL
@@ -132,3 +133,22 @@ def test_the_option_from_the_command_line_is_a_clear_yes_or_no():
 
     with pytest.raises(SourceError, match="gyro_residual must be true or false"):
         open_simulated("room-loop", duration=1.0, gyro_residual="maybe")
+
+
+def test_simulate_and_info_say_which_gyro_model_a_session_used(tmp_path):
+    from typer.testing import CliRunner
+
+    from iloco.cli import app
+    from iloco.recording import SessionReader
+
+    runner = CliRunner()
+    small = ["--duration", "0.5", "--size", "160x90", "--depth-size", "80x45"]
+    for flag, model in (([], "coremotion-residual"), (["--exact-gyro"], "exact-correction")):
+        out = tmp_path / f"{model}.mcap"
+        result = runner.invoke(app, ["simulate", "room-loop", *small, *flag, "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        meta = SessionReader(out).metadata
+        assert meta["gyro_model"] == model
+        assert ("coremotion_rate_residual" in meta) == (model == "coremotion-residual")
+        info = runner.invoke(app, ["info", str(out)], terminal_width=200)
+        assert f"gyro_model={model}" in info.output
