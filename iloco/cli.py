@@ -357,8 +357,17 @@ def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "12
     neither is given) that prints where each server can be reached."""
     if not viewer and not publish:
         return None
+    from iloco.optional import MissingPart, require
     from iloco.sinks_factory import addresses, exposure_warning, make_sinks
 
+    names = [n.strip() for item in publish for n in item.split(",")]
+    try:  # before any session starts (serve makes its sinks per phone session, on a thread)
+        if viewer:
+            require("viewer", "--viewer")
+        if "foxglove" in names:
+            require("publish", "--publish foxglove")
+    except MissingPart as err:
+        _fail(str(err))
     warning = exposure_warning(output_host)
 
     def make() -> list:

@@ -135,3 +135,23 @@ def test_the_cli_reports_a_missing_extra_without_a_traceback(monkeypatch, capsys
     assert exit_info.value.exit_code == 2
     err = capsys.readouterr().err
     assert "pip install 'iloco[viewer]'" in err and "Traceback" not in err
+
+
+def test_serve_refuses_a_missing_extra_before_any_phone_connects(monkeypatch, capsys):
+    """serve makes its sinks per phone session, on the runner's thread: the check is up front."""
+    import typer
+
+    import iloco.optional
+    from iloco import cli
+
+    real = iloco.optional.importlib.import_module
+
+    def without_foxglove(name: str, *args):
+        if name == "foxglove":
+            raise ModuleNotFoundError("No module named 'foxglove'", name="foxglove")
+        return real(name, *args)
+
+    monkeypatch.setattr(iloco.optional.importlib, "import_module", without_foxglove)
+    with pytest.raises(typer.Exit):
+        cli._sink_factory(None, ["jsonl,foxglove"])
+    assert "pip install 'iloco[publish]'" in capsys.readouterr().err
