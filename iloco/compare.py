@@ -194,8 +194,8 @@ def figure6_clauses(tables: dict[str, DriftTable], ate: dict[str, dict[str, floa
 
     - translation: the fusion lowest and the IMU alone highest at every time, on the mean;
     - yaw: the fusion lowest from :data:`YAW_FROM_S` on, on the mean;
-    - ATE: the fusion's at most :data:`ATE_RATIO_MEAN` times the VO's on the mean over runs,
-      and no run above :data:`ATE_RATIO_EACH` times.
+    - ATE: the fusion's at most :data:`ATE_RATIO_MEAN` times the VO's, as the mean of the
+      runs' ratios, and no run above :data:`ATE_RATIO_EACH` times.
 
     ``ate``: per mode, each run's ATE RMSE by run name. A clause whose modes were not
     compared is left out.
@@ -233,7 +233,7 @@ def figure6_clauses(tables: dict[str, DriftTable], ate: dict[str, dict[str, floa
         )
     if {"fused", "vo"} <= set(ate):
         ratios = {run: ate["fused"][run] / ate["vo"][run] for run in ate["fused"]}
-        mean_ratio = float(np.mean(list(ate["fused"].values())) / np.mean(list(ate["vo"].values())))
+        mean_ratio = float(np.mean(list(ratios.values())))  # the mean of the runs' ratios
         worst = max(ratios, key=ratios.get)
         clauses.append(
             {

@@ -182,12 +182,13 @@ def test_figure6_clauses_hold_where_the_order_and_ratios_say_so():
         "vo": _table([0.02, 0.04, 0.06], [0.5, 0.9, 1.2]),
         "fused": _table([0.01, 0.02, 0.03], [0.2, 0.1, 0.2]),  # yaw not lowest at 10 s only
     }
-    ate = {"vo": {"s0": 0.10, "s1": 0.10}, "fused": {"s0": 0.05, "s1": 0.07}}
+    ate = {"vo": {"s0": 0.10, "s1": 0.20}, "fused": {"s0": 0.05, "s1": 0.12}}
     clauses = {c["clause"].split(":")[0]: c for c in figure6_clauses(tables, ate)}
     assert clauses["translation"]["holds"] and clauses["yaw"]["holds"]
     assert clauses["ATE"]["holds"]
-    assert clauses["ATE"]["mean_ratio"] == pytest.approx(0.6)
-    assert clauses["ATE"]["ratios"] == pytest.approx({"s0": 0.5, "s1": 0.7})
+    # The mean of the runs' ratios (0.5 and 0.6), not the ratio of the means (0.57).
+    assert clauses["ATE"]["mean_ratio"] == pytest.approx(0.55)
+    assert clauses["ATE"]["ratios"] == pytest.approx({"s0": 0.5, "s1": 0.6})
 
 
 def test_figure6_clauses_say_where_they_fail():
@@ -214,7 +215,7 @@ def test_compare_states_which_figure6_clauses_hold(compared):
     clauses = summary["figure6_clauses"]
     assert [c["clause"].split(":")[0] for c in clauses] == ["translation", "yaw", "ATE"]
     ate = {m: summary["modes"][m]["ate_rmse_m"] for m in ("vo", "fused")}
-    assert clauses[2]["mean_ratio"] == pytest.approx(ate["fused"] / ate["vo"])
+    assert clauses[2]["mean_ratio"] == pytest.approx(ate["fused"] / ate["vo"])  # one run
     assert "### the Figure-6 clauses" in (out / "figure6.md").read_text()
     assert json.loads((out / "figure6.json").read_text())["clauses"] == clauses
     for c in clauses:
