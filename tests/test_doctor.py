@@ -155,3 +155,32 @@ def test_serve_refuses_a_missing_extra_before_any_phone_connects(monkeypatch, ca
     with pytest.raises(typer.Exit):
         cli._sink_factory(None, ["jsonl,foxglove"])
     assert "pip install 'iloco[publish]'" in capsys.readouterr().err
+
+
+def test_every_package_iloco_imports_is_a_declared_dependency():
+    """An import that only arrives because another package needs it today (pydantic did, via
+    typer) breaks the day that package stops needing it."""
+    import ast
+    import importlib.metadata as metadata
+    import sys
+    from pathlib import Path
+
+    import iloco
+
+    imported = set()
+    for path in Path(iloco.__file__).parent.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {alias.name.split(".")[0] for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                imported.add(node.module.split(".")[0])
+    third_party = imported - set(sys.stdlib_module_names) - {"iloco"}
+    declared = {Requirement(r).name.lower() for r in metadata.requires("iloco") or []}
+    providers = metadata.packages_distributions()
+    undeclared = {
+        module: providers.get(module)
+        for module in third_party
+        if not {d.lower() for d in providers.get(module, [])} & declared
+    }
+    assert not undeclared, f"imported but not declared in pyproject.toml: {undeclared}"
+    assert {"pydantic", "packaging"} <= declared
