@@ -41,4 +41,23 @@ def warm_up_front_ends() -> float:
     for odometry in (RgbdOdometry(), DepthIcpOdometry()):
         for frame in frames:
             odometry.process(frame)
+    _warm_up_joint_refinement(frames)
     return time.perf_counter() - start
+
+
+def _warm_up_joint_refinement(frames: list[RgbdFrame]) -> None:
+    """The VO's joint visual + depth refinement runs only on keyframes that need it, which the
+    synthetic frames never do: its kernels (the visual normal equations, and ICP's
+    accumulation called from Python) are compiled here instead. Without this, the first run
+    of ``iloco demo`` stalled about a second for them, ~3 s into the stream."""
+    from iloco.odometry import icp
+    from iloco.odometry.joint import VisualTerms, icp_depth_stages, visual_normal_equations
+
+    K = np.array([[250.0, 0.0, 160.0], [0.0, 250.0, 90.0], [0.0, 0.0, 1.0]])
+    X = np.array([[0.1, 0.0, 1.5], [-0.2, 0.1, 2.0], [0.0, -0.1, 1.0]])
+    pixels = (X @ K.T)[:, :2] / X[:, 2:]
+    visual_normal_equations(np.eye(4), VisualTerms.make(X, pixels, K, depths=X[:, 2]), 1.0)
+    cfg = icp.IcpConfig()
+    ref, cur = (icp.prepare(f.depth, f.intrinsics, f.confidence, cfg) for f in frames[:2])
+    for terms, _ in icp_depth_stages(ref, cur, cfg):
+        terms(np.eye(4))
