@@ -103,17 +103,22 @@ def test_a_missing_system_library_names_the_apt_line():
     assert "sudo apt-get install -y libusb-1.0-0" in message
 
 
-def test_a_missing_extra_names_the_pip_line(monkeypatch):
+def _pretend_missing(monkeypatch, module: str) -> None:
+    """``module`` fails to import where iloco.optional imports the extras."""
     import iloco.optional
 
     real = iloco.optional.importlib.import_module
 
-    def without_rerun(name: str, *args):
-        if name == "rerun":
-            raise ModuleNotFoundError("No module named 'rerun'", name="rerun")
+    def without(name: str, *args):
+        if name == module:
+            raise ModuleNotFoundError(f"No module named {module!r}", name=module)
         return real(name, *args)
 
-    monkeypatch.setattr(iloco.optional.importlib, "import_module", without_rerun)
+    monkeypatch.setattr(iloco.optional.importlib, "import_module", without)
+
+
+def test_a_missing_extra_names_the_pip_line(monkeypatch):
+    _pretend_missing(monkeypatch, "rerun")
     with pytest.raises(MissingPart, match=r"pip install 'iloco\[viewer\]'"):
         require("viewer", "--viewer")
     assert require("publish").__name__ == "foxglove"  # what is installed still loads
@@ -141,17 +146,9 @@ def test_serve_refuses_a_missing_extra_before_any_phone_connects(monkeypatch, ca
     """serve makes its sinks per phone session, on the runner's thread: the check is up front."""
     import typer
 
-    import iloco.optional
     from iloco import cli
 
-    real = iloco.optional.importlib.import_module
-
-    def without_foxglove(name: str, *args):
-        if name == "foxglove":
-            raise ModuleNotFoundError("No module named 'foxglove'", name="foxglove")
-        return real(name, *args)
-
-    monkeypatch.setattr(iloco.optional.importlib, "import_module", without_foxglove)
+    _pretend_missing(monkeypatch, "foxglove")
     with pytest.raises(typer.Exit):
         cli._sink_factory(None, ["jsonl,foxglove"])
     assert "pip install 'iloco[publish]'" in capsys.readouterr().err
