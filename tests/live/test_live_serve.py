@@ -42,11 +42,14 @@ def test_live_slam_over_loopback_matches_the_offline_run(simulated, tmp_path):
     )
     estimates = []
     with runner:
+        # Half the app's pace: how many frames a live run keeps follows the host's speed (on
+        # the shared 2-core machines 30-95 % at full pace), and this test is of the wiring and
+        # of the accuracy that follows, not of speed (bench/bench_latency.py measures that).
         phone, emulator, errors = stream_in_background(
-            runner.video_port, runner.imu_port, events_between(truth), speed=1.0
+            runner.video_port, runner.imu_port, events_between(truth), speed=0.5
         )
-        results = runner.run(sessions=1, on_estimate=estimates.append, timeout=30)
-        phone.join(30)
+        results = runner.run(sessions=1, on_estimate=estimates.append, timeout=45)
+        phone.join(45)
     assert not errors
     (result,) = results
     assert result.error is None and result.run is not None
