@@ -42,7 +42,9 @@ def test_low_disk_stops_recording_and_the_file_stays_readable(tmp_path, caplog):
 
 
 def test_server_serves_without_disk_space(make_server):
-    st, live = make_server(min_free_bytes=1 << 62)
+    # Room for every picture in the live queue: with the default (the freshest one waiting), a
+    # collector thread that a loaded machine schedules late loses one, by design.
+    st, live = make_server(min_free_bytes=1 << 62, live_max_frames=8)
     nals = encode_pictures([textured(i) for i in range(3)])
     depth = np.full((180, 320), 2.0, dtype="<f2").tobytes()
     with connect(st.server.video_port) as sock:
