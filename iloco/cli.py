@@ -358,9 +358,9 @@ def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "12
     if not viewer and not publish:
         return None
     from iloco.optional import MissingPart, require
-    from iloco.sinks_factory import addresses, exposure_warning, make_sinks
+    from iloco.sinks_factory import addresses, exposure_warning, make_sinks, publisher_names
 
-    names = [n.strip() for item in publish for n in item.split(",")]
+    names = publisher_names(publish)
     try:  # before any session starts (serve makes its sinks per phone session, on a thread)
         if viewer:
             require("viewer", "--viewer")

@@ -11,6 +11,11 @@ from iloco.sinks import Sink
 PUBLISHERS = ("foxglove", "jsonl")
 
 
+def publisher_names(publish: list[str] | None) -> list[str]:
+    """``--publish`` values, repeated or comma-separated (``jsonl,foxglove``), one name each."""
+    return [name.strip() for item in publish or [] for name in item.split(",") if name.strip()]
+
+
 def _pick(options: dict, prefix: str) -> dict:
     """``prefix_name`` options (e.g. ``foxglove_port=0``) as keyword arguments (``port=0``)."""
     head = f"{prefix}_"
@@ -45,7 +50,7 @@ def make_sinks(
 
 def _make(sinks: list[Sink], viewer: str | None, publish: list[str] | None, options: dict) -> None:
     host = options.get("host") or "127.0.0.1"
-    publish = [name.strip() for item in publish or [] for name in item.split(",") if name.strip()]
+    publish = publisher_names(publish)
     unknown = [p for p in publish or [] if p not in PUBLISHERS]
     if unknown:
         raise ValueError(f"unknown --publish {', '.join(unknown)}: choose from {PUBLISHERS}")
