@@ -352,6 +352,18 @@ _OUTPUT_HOST_HELP = (
 )
 
 
+def _check_output_host(host: str) -> None:
+    """Fail now on an --output-host this computer cannot listen on, not at serve's first
+    phone session (its sinks are made per session, on the runner's thread)."""
+    import socket
+
+    try:
+        with socket.socket() as probe:
+            probe.bind((host, 0))
+    except OSError as err:
+        _fail(f"--output-host {host}: cannot listen there ({err})")
+
+
 def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "127.0.0.1"):
     """What ``--viewer`` / ``--publish`` ask for, as a function giving fresh sinks (None when
     neither is given) that prints where each server can be reached."""
@@ -368,6 +380,7 @@ def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "12
             require("publish", "--publish foxglove")
     except MissingPart as err:
         _fail(str(err))
+    _check_output_host(output_host)
     warning = exposure_warning(output_host)
 
     def make() -> list:

@@ -181,3 +181,15 @@ def test_every_package_iloco_imports_is_a_declared_dependency():
     }
     assert not undeclared, f"imported but not declared in pyproject.toml: {undeclared}"
     assert {"pydantic", "packaging"} <= declared
+
+
+def test_an_output_host_this_computer_does_not_have_fails_up_front(capsys):
+    import typer
+
+    from iloco import cli
+
+    with pytest.raises(typer.Exit) as exit_info:
+        cli._sink_factory(None, ["jsonl"], "203.0.113.7")  # TEST-NET-3: no local interface
+    assert exit_info.value.exit_code == 2
+    assert "--output-host 203.0.113.7: cannot listen there" in capsys.readouterr().err
+    assert cli._sink_factory(None, ["jsonl"], "127.0.0.1") is not None
