@@ -46,7 +46,8 @@ from iloco.config import SlamConfig, load_config
 from iloco.eval import evaluate
 from iloco.eval.drift import DEFAULT_TIMES, drift_table
 from iloco.odometry.base import PoseEstimate
-from iloco.odometry.rgbd import RgbdOdometry, config_for_source
+from iloco.odometry.rgbd import RgbdOdometry
+from iloco.odometry.settings import config_for_source
 from iloco.recording import SessionReader
 from iloco.run import make_front_end
 from iloco.slam import Slam

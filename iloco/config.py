@@ -1,18 +1,33 @@
-"""The fusion pipeline's settings as typed models, with a YAML overlay.
+"""Every setting of a run in one typed tree, with a YAML overlay.
 
-Defaults live here, in one place; a YAML file overrides any subset of them
-(``load_config("my.yaml")``), unknown keys are errors (a typo must not pass silently), and
-every run writes the full configuration it ran with (``config.yaml``) beside its outputs, so
-that a result can always be reproduced. ``iloco config dump`` prints the defaults.
+One section per part: ``source`` (what ran, with its own options), ``mode``, the front ends'
+``vo``, ``icp`` and ``imu_odometry`` (:mod:`iloco.odometry.settings`), and the fusion's
+``time_offset``, ``init``, ``smoother``, ``pose_graph``. Defaults live in the models; a YAML
+file overrides any subset (``load_config("my.yaml")``); unknown keys are errors (a typo must
+not pass silently). A source adjusts the settings in one visible step, :func:`for_source`,
+and every run writes the tree it ran with, adjusted, as ``config.yaml``:
+``iloco run SOURCE --config RUN/config.yaml`` runs it again, to the byte.
+``iloco config dump`` prints the defaults; ``docs/tuning.md`` says what they were measured on.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
+
+from iloco.odometry.settings import (
+    IcpOdometryConfig,
+    ImuOdometryConfig,
+    RgbdVoConfig,
+    config_for_source,
+)
+
+#: What ``iloco run --mode`` takes.
+MODES = ("fused", "vo", "icp", "imu")
 
 
 class _Model(BaseModel):
@@ -126,8 +141,22 @@ class PoseGraphConfig(_Model):
     optimise_every: int = Field(10, ge=1)
 
 
+class SourceConfig(_Model):
+    """What the run read: the source as given (a path, ``KIND:PATH`` or ``sim:SCENARIO``) and
+    its own options, complete where the source knows them all (a ``sim:`` source's
+    ``duration``, ``seed``, ``timing``, ...). ``iloco run`` applies them when it is given the
+    same source again; options on its command line win."""
+
+    spec: str | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
 class SlamConfig(_Model):
-    """Everything :class:`iloco.slam.Slam` needs to know."""
+    """The whole tree: every part's settings (:class:`iloco.slam.Slam` and every front end)."""
+
+    #: Which estimator runs (``iloco run --mode``): the fused SLAM or one front end alone.
+    mode: Literal["fused", "vo", "icp", "imu"] = "fused"
+    source: SourceConfig = Field(default_factory=SourceConfig)
 
     #: "auto": RGB-D VO when frames have colour, depth ICP when they do not.
     front_end: Literal["auto", "vo", "icp"] = "auto"
@@ -142,6 +171,45 @@ class SlamConfig(_Model):
     init: InitConfig = InitConfig()
     smoother: SmootherConfig = SmootherConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+    #: The RGB-D visual odometry (``mode: vo``, and the fused mode's front end with colour).
+    vo: RgbdVoConfig = Field(default_factory=RgbdVoConfig)
+    #: Depth ICP odometry (``mode: icp``, and the fused mode's front end without colour).
+    icp: IcpOdometryConfig = Field(default_factory=IcpOdometryConfig)
+    #: IMU dead reckoning (``mode: imu``).
+    imu_odometry: ImuOdometryConfig = Field(default_factory=ImuOdometryConfig)
+
+
+def for_source(config: SlamConfig, metadata: dict | None) -> SlamConfig:
+    """``config`` as this source needs it: the one place where a source adjusts settings.
+
+    - ``vo``: frame times the source invents (``timing: nominal``) turn the speed checks off
+      (:func:`iloco.odometry.settings.config_for_source`);
+    - ``smoother.imu`` "auto" becomes the source's IMU (simulator, EuRoC, iPhone);
+    - ``imu_odometry.corrected_gyro_bias_sigma`` unset takes that IMU's figure;
+    - ``time_offset.dejitter`` "auto" is on where the source stamps frames at send time.
+
+    Idempotent: an adjusted tree (a run's ``config.yaml``) comes out as it went in.
+    """
+    from iloco.backend.imu_params import imu_name_for, imu_params_for
+
+    metadata = metadata or {}
+    vo = config_for_source(metadata, config.vo)
+    imu = imu_name_for(config.smoother.imu, metadata)
+    imu_odometry = config.imu_odometry
+    if imu_odometry.corrected_gyro_bias_sigma is None:
+        sigma = imu_params_for(imu, metadata).corrected_gyro_bias_sigma
+        imu_odometry = replace(imu_odometry, corrected_gyro_bias_sigma=sigma)
+    dejitter = config.time_offset.dejitter
+    if dejitter == "auto":
+        dejitter = "on" if metadata.get("timing") == "send" else "off"
+    return config.model_copy(
+        update={
+            "vo": vo,
+            "imu_odometry": imu_odometry,
+            "smoother": config.smoother.model_copy(update={"imu": imu}),
+            "time_offset": config.time_offset.model_copy(update={"dejitter": dejitter}),
+        }
+    )
 
 
 def _merge(base: dict, overlay: dict) -> dict:

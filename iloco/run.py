@@ -13,7 +13,6 @@ it emitted causally), ``timings.json`` (per frame and per stage) and ``config.ya
 
 from __future__ import annotations
 
-import importlib
 import json
 import time
 from collections import Counter
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from iloco.config import MODES, SlamConfig, for_source, write_config
 from iloco.eval import Evaluation, evaluate
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
 from iloco.pipeline import prefetched
@@ -31,40 +31,30 @@ from iloco.sources.base import Source
 from iloco.trajectory_io import write_kitti, write_tum
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
-#: mode -> (module, class) of its front end, imported only when used.
-FRONT_ENDS: dict[str, tuple[str, str]] = {
-    "imu": ("iloco.odometry.imu", "ImuOdometry"),
-    "vo": ("iloco.odometry.rgbd", "RgbdOdometry"),
-    "icp": ("iloco.odometry.icp", "DepthIcpOdometry"),
-    "fused": ("iloco.slam", "Slam"),
-}
+#: What ``--mode`` takes: the fused SLAM, or one front end alone.
+FRONT_ENDS = MODES
 
 
-def make_front_end(mode: str, metadata: dict | None = None, config=None) -> Odometry:
-    if mode not in FRONT_ENDS:
-        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(FRONT_ENDS)}")
-    module, cls = FRONT_ENDS[mode]
+def configured(config: SlamConfig | None, mode: str, metadata: dict | None) -> SlamConfig:
+    """The tree a run of ``mode`` on this source runs with (and writes as config.yaml)."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    config = (config or SlamConfig()).model_copy(update={"mode": mode})
+    return for_source(config, metadata)
+
+
+def make_front_end(
+    mode: str, metadata: dict | None = None, config: SlamConfig | None = None
+) -> Odometry:
+    """The estimator of ``mode``: :class:`iloco.slam.Slam` for "fused", else the front end."""
+    config = configured(config, mode, metadata)
     if mode == "fused":
         from iloco.slam import Slam
 
         return Slam(config, metadata=metadata)
-    if mode == "vo":
-        from iloco.odometry.rgbd import RgbdOdometry, config_for_source
+    from iloco.odometry.factory import make_odometry
 
-        return RgbdOdometry(config_for_source(metadata))
-    if mode == "imu":
-        from iloco.backend.imu_params import imu_params_for
-        from iloco.odometry.imu import ImuOdometry, ImuOdometryConfig
-
-        # A corrected rate (gravity-removed input) keeps only what the device's figures say.
-        sigma = imu_params_for("auto", metadata or {}).corrected_gyro_bias_sigma
-        return ImuOdometry(ImuOdometryConfig(corrected_gyro_bias_sigma=sigma))
-    try:
-        return getattr(importlib.import_module(module), cls)()
-    except ModuleNotFoundError as err:
-        if err.name != module:
-            raise
-        raise ValueError(f"the {mode} front end ({module}) is not part of this install") from None
+    return make_odometry(mode, config)
 
 
 def up_axis(metadata: dict) -> tuple[float, float, float]:
@@ -103,9 +93,17 @@ class SlamLoop:
     count, report and write their outputs the same way (:meth:`finish`).
     """
 
-    def __init__(self, odometry: Odometry, mode: str, sinks: list[Sink] | None = None) -> None:
+    def __init__(
+        self,
+        odometry: Odometry,
+        mode: str,
+        sinks: list[Sink] | None = None,
+        config: SlamConfig | None = None,
+    ) -> None:
         self.odometry = odometry
         self.mode = mode
+        #: The tree the run ran with, written as config.yaml (:func:`configured`).
+        self.config = config
         self.sinks = sinks if isinstance(sinks, SinkGroup) else SinkGroup(sinks)
         self.counts: Counter[str] = Counter()
         self.states: Counter[str] = Counter()
@@ -176,6 +174,8 @@ class SlamLoop:
             out / "trajectory.tum", trajectory, header=f"iloco run --mode {mode}: camera poses"
         )
         write_kitti(out / "trajectory.kitti", trajectory)
+        if self.config is not None:
+            write_config(self.config, out / "config.yaml")
         fused = _write_fused_outputs(odometry, out)
         duration = float(trajectory.timestamps[-1] - trajectory.timestamps[0])
         per_event = self.per_event
@@ -241,8 +241,11 @@ def run_source(
     ``prefetch``: read the source and prepare each frame (decoding, ORB) on a worker thread
     ahead of the tracker (:func:`iloco.pipeline.prefetched`): the same estimates, on two cores.
     """
+    config = configured(config, mode, source.metadata)
+    if config.source.spec is None:
+        config = config.model_copy(update={"source": {"spec": source.name, "options": {}}})
     odometry = front_end or make_front_end(mode, source.metadata, config)
-    loop = SlamLoop(odometry, mode, sinks)
+    loop = SlamLoop(odometry, mode, sinks, config)
     for event in _events(source, odometry, prefetch):
         loop.step(event)
         if progress is not None:
@@ -263,8 +266,6 @@ def _write_fused_outputs(odometry: Odometry, out: Path) -> dict:
     """The fused mode's own files; what it reports goes into run.json."""
     if not hasattr(odometry, "online_trajectory"):
         return {}
-    from iloco.config import write_config
-
     online = odometry.online_trajectory()
     if len(online):
         write_tum(
@@ -273,5 +274,4 @@ def _write_fused_outputs(odometry: Odometry, out: Path) -> dict:
             header="iloco run --mode fused: online (causal) camera poses",
         )
     (out / "timings.json").write_text(json.dumps(odometry.timings(), indent=1) + "\n")
-    write_config(odometry.config, out / "config.yaml")
     return {"fused": odometry.summary(), "world_frame": odometry.world_frame}

@@ -80,9 +80,10 @@ from iloco.backend.imu_params import imu_params_for
 from iloco.backend.live import ImuPropagator
 from iloco.backend.pose_graph import PoseGraph
 from iloco.backend.smoother import VisualInertialSmoother
-from iloco.config import SlamConfig
+from iloco.config import SlamConfig, for_source
 from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose, project_to_so3
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.odometry.factory import make_odometry
 from iloco.odometry.imu import combine_bias_priors, still_gyro_mean
 from iloco.time_offset import FrameClock, TimeOffsetEstimate, TimeOffsetTracker
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
@@ -188,8 +189,8 @@ class Slam:
         metadata: dict | None = None,
         front_end: Odometry | None = None,
     ) -> None:
-        self.config = config or SlamConfig()
         self.metadata = dict(metadata or {})
+        self.config = for_source(config or SlamConfig(), self.metadata)
         self._front = front_end
         self.T_dev_from_cam = dev_from_cam(self.metadata)
         self._T_cam_from_dev = invert_pose(self.T_dev_from_cam)
@@ -240,11 +241,9 @@ class Slam:
         self._hint_prev_t: float | None = None
         self._hint_bias: FloatArray | None = None
         self.stats = _Stats()
-        dejitter = self.config.time_offset.dejitter
-        if dejitter == "auto":
-            dejitter = "on" if self.metadata.get("timing") == "send" else "off"
         #: Frame stamps put back on the camera's steady grid (send-time stamps jitter).
-        self.frame_clock: FrameClock | None = FrameClock() if dejitter == "on" else None
+        on = self.config.time_offset.dejitter == "on"
+        self.frame_clock: FrameClock | None = FrameClock() if on else None
 
     # --- the Odometry protocol ---------------------------------------------------------
     @property
@@ -534,14 +533,7 @@ class Slam:
             kind = self.config.front_end
             if kind == "auto":
                 kind = "vo" if frame.colour is not None else "icp"
-            if kind == "vo":
-                from iloco.odometry.rgbd import RgbdOdometry, config_for_source
-
-                self._front = RgbdOdometry(config_for_source(self.metadata))
-            else:
-                from iloco.odometry.icp import DepthIcpOdometry
-
-                self._front = DepthIcpOdometry()
+            self._front = make_odometry(kind, self.config)
         return self._front
 
     def _ready_to_fuse(self, stamp: float) -> bool:

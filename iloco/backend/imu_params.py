@@ -268,15 +268,21 @@ IPHONE = ImuParams(
 )
 
 
+def imu_name_for(name: str, metadata: dict) -> str:
+    """Which IMU ``name`` means for this source: "auto" picks it from the source."""
+    if name != "auto":
+        return name
+    source = str(metadata.get("source", "")).lower()
+    return "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
+
+
 def imu_params_for(name: str, metadata: dict) -> ImuParams:
     """The IMU noise figures: named, or ("auto") from the source.
 
     EuRoC's are those measured on its flying MAV, not the datasheet's (see
     :mod:`iloco.backend.imu_params`).
     """
-    if name == "auto":
-        source = str(metadata.get("source", "")).lower()
-        name = "sim" if source == "simulator" else "euroc" if source == "euroc" else "iphone"
+    name = imu_name_for(name, metadata)
     if name == "sim" and metadata.get("coremotion_rate_residual"):
         return SIM_PHONE_RESIDUAL
     return {"sim": SIM_PHONE, "euroc": EUROC_IN_FLIGHT, "iphone": IPHONE}[name]

@@ -8,62 +8,14 @@ is. It never looks ahead: what it returns is causal.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from enum import Enum
 from typing import Protocol, runtime_checkable
 
-import numpy as np
-from numpy.typing import NDArray
-
+from iloco.estimates import KeyframeSnapshot, Measurement, PoseEstimate, TrackingState
 from iloco.types import Event, Trajectory
 
-
-class TrackingState(str, Enum):
-    """How a front end's latest estimate came about."""
-
-    INITIALISING = "initialising"
-    OK = "ok"
-    #: Tracking failed for this frame (too few inliers, implausible motion, degenerate
-    #: geometry); the pose is a prediction, not a measurement.
-    LOST = "lost"
-    #: Tracking came back (against the last keyframe) after being lost.
-    RECOVERED = "recovered"
-
-
-@dataclass(frozen=True, eq=False)
-class PoseEstimate:
-    """One causal estimate at time ``t`` (capture time, seconds).
-
-    ``T_world_from_cam``: the camera pose (OpenCV axes) in the front end's world frame.
-    ``T_ref_from_cam`` / ``ref_t``: the measured motion from the reference frame (the keyframe
-    or previous frame it tracked against, at time ``ref_t``) to this one, and its 6x6
-    ``covariance`` in GTSAM's tangent order ``(omega, v)`` (None when not measured).
-    ``anchors``: a new keyframe's further measurements, against keyframes before its
-    reference (the VO's ``keyframe_anchors``), that its world pose was fused from: a back end
-    that takes only ``T_ref_from_cam`` has a chain of keyframes where the front end had more.
-    """
-
-    t: float
-    T_world_from_cam: NDArray[np.float64]
-    state: TrackingState = TrackingState.OK
-    ref_t: float | None = None
-    T_ref_from_cam: NDArray[np.float64] | None = None
-    covariance: NDArray[np.float64] | None = None
-    inliers: int = 0
-    keyframe: bool = False
-    #: Free-form diagnostics (method used, iterations, residuals, why tracking was lost).
-    info: dict = field(default_factory=dict)
-    anchors: tuple[Measurement, ...] = ()
-
-
-@dataclass(frozen=True, eq=False)
-class Measurement:
-    """A measured motion ``T_ref_from_cam`` from the frame at ``ref_t``, with its 6x6
-    ``covariance`` (GTSAM's ``(omega, v)``)."""
-
-    ref_t: float
-    T_ref_from_cam: NDArray[np.float64]
-    covariance: NDArray[np.float64]
+#: The estimates' types live in :mod:`iloco.estimates` (sinks use them too); front ends
+#: import them from here.
+__all__ = ["KeyframeSnapshot", "Measurement", "Odometry", "PoseEstimate", "TrackingState"]
 
 
 @runtime_checkable

@@ -17,37 +17,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.odometry.normals import jit_cached
+from iloco.odometry.settings import MatchConfig, OrbConfig
+
+__all__ = ["Features", "LshIndex", "MatchConfig", "OrbConfig", "OrbExtractor"]
 
 #: FLANN's index kind for binary descriptors (locality-sensitive hashing).
 _FLANN_INDEX_LSH = 6
 #: The seed of every LSH index's hash tables (any fixed value: the same tables every time).
 _LSH_SEED = 0x7FFFFFFF
-
-
-@dataclass(frozen=True)
-class OrbConfig:
-    """How many ORB features to find and how to spread them."""
-
-    #: Target number of features per picture.
-    n_features: int = 1000
-    #: Grid (columns, rows) over the picture; each cell keeps at most its share of features.
-    grid: tuple[int, int] = (8, 6)
-    scale_factor: float = 1.2
-    n_levels: int = 6
-    #: FAST threshold, tuned once so that one pass finds corners even in quiet cells (the
-    #: simulator's soft textures and real walls); the per-cell cap trims the busy ones.
-    #: A second, masked pass at a lower threshold cost a whole second detection.
-    fast_threshold: int = 7
-    #: A safety bound on the corners ORB returns before the grid trims them, far above what
-    #: a 640-wide picture has at ``fast_threshold`` (~2k simulated, ~8k real), so that
-    #: ORB's global cut never lets busy cells crowd quiet ones out.
-    max_candidates: int = 30000
-    edge_threshold: int = 19
-    #: Local contrast equalisation (CLAHE clip limit; None: off) before detection, so that
-    #: soft, low-contrast textures still give FAST corners. Descriptors are then computed
-    #: on the same equalised picture in every frame, so they stay comparable.
-    clahe_clip: float | None = 2.0
-    clahe_tiles: tuple[int, int] = (8, 8)
 
 
 @dataclass(frozen=True)
@@ -384,20 +361,6 @@ def _empty() -> Features:
         np.zeros(0, np.int32),
         np.zeros(0, np.float32),
     )
-
-
-@dataclass(frozen=True)
-class MatchConfig:
-    """Matching knobs: Lowe's ratio, the mutual check, and a hard Hamming cut-off."""
-
-    ratio: float = 0.8
-    mutual: bool = True
-    max_distance: int = 80
-    #: LSH index: tables, key bits, multi-probe level; ``checks`` at query time.
-    lsh_tables: int = 6
-    lsh_key_size: int = 12
-    lsh_probe_level: int = 1
-    checks: int = 32
 
 
 class LshIndex:

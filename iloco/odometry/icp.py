@@ -45,16 +45,15 @@ from iloco.odometry.lie_kernels import (
     solve_small_kernel,
 )
 from iloco.odometry.normals import (
-    DEFAULT_CONFIDENCE_WEIGHTS,
     DepthPyramid,
     build_pyramid,
     jit_cached,
 )
+from iloco.odometry.settings import IcpConfig, IcpOdometryConfig
 from iloco.pipeline.prefetch import PreparedFrames
 from iloco.types import Event, Intrinsics, RgbdFrame, Trajectory
 
 FloatArray = NDArray[np.float64]
-ROBUST_KERNELS = ("huber", "tukey", "none")
 # Fast maths that still honours NaN and inf (the maps hold NaN where there is no depth).
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
@@ -66,57 +65,6 @@ def _jit(fn):
         return numba.njit(cache=True, fastmath=_FASTMATH, nogil=True)(fn)
     except RuntimeError:  # no writable cache location (read-only install)
         return numba.njit(fastmath=_FASTMATH, nogil=True)(fn)
-
-
-@dataclass(frozen=True)
-class IcpConfig:
-    """Knobs of one alignment. Distances in metres."""
-
-    #: Pyramid levels (finest first: 1 = full resolution only).
-    levels: int = 3
-    #: Gauss-Newton iterations per level, coarsest level first.
-    iterations: tuple[int, ...] = (6, 5, 4)
-    #: Correspondence gate (m) at the finest level; each coarser level doubles it.
-    max_distance: float = 0.05
-    #: Largest angle between matched normals.
-    max_normal_angle_deg: float = 30.0
-    #: "huber", "tukey" or "none", with its scale in metres of point-to-plane residual.
-    robust: str = "huber"
-    robust_scale: float = 0.01
-    #: Use every ``stride``-th pixel (in u and v) of the current frame at the finest level.
-    stride: int = 2
-    #: Weights of LiDAR confidence 0, 1, 2; 0 drops the pixel.
-    confidence_weights: tuple[float, float, float] = DEFAULT_CONFIDENCE_WEIGHTS
-    min_depth: float = 0.1
-    max_depth: float = 6.0
-    #: Edge-preserving smoothing of the depth before points and normals (pixels; 0: none).
-    smooth_radius: int = 2
-    #: Pixels this close (at the finest level) to a depth edge or hole are not matched.
-    edge_radius: int = 0
-    #: Tangents of the normals are averaged over this many pixels (finest level; halved per
-    #: level): noisy LiDAR normals otherwise invent constraints along flat surfaces.
-    normal_radius: int = 2
-    #: 2x2-bin the depth map this many times before the finest level (0: full resolution).
-    decimate: int = 0
-    #: A direction whose unit-free eigenvalue (fraction of the total weight) is below this
-    #: is degenerate: not solved for, kept at the initial guess.
-    degenerate_eigen: float = 0.002
-    #: Standard deviation reported in degenerate directions (m, and m at the median depth
-    #: for rotations).
-    degenerate_sigma: float = 1.0
-    #: Neighbouring pixels are not independent measurements: the covariance is inflated by
-    #: this factor (roughly the number of pixels per independent LiDAR sample).
-    covariance_inflation: float = 100.0
-    #: Fewer inlier pairs than this at the finest level: the alignment failed.
-    min_inliers: int = 200
-    #: Stop a level when the update is below this (rad, and m).
-    converged: float = 1e-5
-
-    def __post_init__(self) -> None:
-        if self.robust not in ROBUST_KERNELS:
-            raise ValueError(f"robust must be one of {ROBUST_KERNELS}, not {self.robust!r}")
-        if self.levels < 1 or len(self.iterations) < self.levels:
-            raise ValueError("need one iteration count per pyramid level")
 
 
 @dataclass(frozen=True, eq=False)
@@ -546,40 +494,6 @@ def prepare(
 
 
 # --- odometry ---------------------------------------------------------------------------------
-
-
-#: ICP for consecutive frames of a dense stream (30-60 Hz): 2x2-binned depth, every binned
-#: pixel, lighter smoothing. A quarter of the work of the full-resolution default, and on
-#: the real and simulated walks more accurate (binning already averages the noise); the
-#: full-resolution default suits wide baselines (e.g. the RGB-D VO's fallback at 6 Hz).
-ODOMETRY_ICP = IcpConfig(decimate=1, stride=1, smooth_radius=1, normal_radius=1)
-
-
-@dataclass(frozen=True)
-class IcpOdometryConfig:
-    """Knobs of :class:`DepthIcpOdometry`."""
-
-    icp: IcpConfig = ODOMETRY_ICP
-    #: Skip frames closer than this (s) to the last processed one (0: use every frame).
-    min_frame_interval: float = 0.0
-    #: New keyframe past this distance (m) or angle (deg) from the current one...
-    keyframe_distance: float = 0.15
-    keyframe_angle_deg: float = 8.0
-    #: ... or when fewer than this fraction of the frame's points found a partner.
-    keyframe_overlap: float = 0.5
-    #: Time (s) over which the constant-velocity model's velocity is measured.
-    velocity_window: float = 0.1
-    #: The predicted velocity fades with this time constant (s; 0: constant velocity).
-    velocity_decay_s: float = 0.5
-    #: The motion prior: how far (std) the velocity may change between processed frames
-    #: (m/s and rad/s); the prediction then holds to ``sigma * dt``. 0 turns the prior off
-    #: (the prediction is then only the starting guess and the value in degenerate
-    #: directions).
-    prior_speed_sigma: float = 0.3
-    prior_rate_sigma: float = 0.5
-    #: An ICP correction (vs the prediction) beyond these is implausible: the frame is LOST.
-    max_correction_m: float = 0.15
-    max_correction_deg: float = 10.0
 
 
 class DepthIcpOdometry:

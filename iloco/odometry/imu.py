@@ -50,6 +50,7 @@ from iloco.geometry import (
     so3_exp,
 )
 from iloco.odometry.base import PoseEstimate, TrackingState
+from iloco.odometry.settings import ImuOdometryConfig
 from iloco.types import Event, ImuSample, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -169,38 +170,6 @@ def gravity_aligned_attitude(
     left = np.cross(up, fwd)
     # Rows: the device-frame coordinates of world x (forward), y (left), z (up).
     return project_to_so3(np.stack([fwd, left, up]))
-
-
-@dataclass(frozen=True)
-class ImuOdometryConfig:
-    """Knobs of :class:`ImuOdometry`."""
-
-    scheme: str = "rotating"
-    #: Seconds at the start used to find the attitude and the gyro bias (raw input), and the
-    #: gyro bias (gravity-removed input, whose rates are already bias-corrected: only if still).
-    init_seconds: float = 1.0
-    #: The start counts as still when the gyro's std is below this (rad/s) and the force's
-    #: magnitude varies by less than ``still_accel_std`` (m/s^2).
-    still_gyro_std: float = 0.02
-    still_accel_std: float = 0.15
-    #: An interval longer than this many times the typical one is a gap.
-    gap_factor: float = 1.5
-    #: Intervals longer than this (s) are not integrated (the sample is dropped, the pose
-    #: held); they say that the IMU stream stopped, not that a sample was lost.
-    max_interval: float = 0.5
-    #: Known biases, subtracted from every sample (rad/s, m/s^2), added to any estimated.
-    gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    #: For gravity-removed input, whose rate the device has already corrected: the sigma
-    #: (rad/s) of what is left of its bias, the prior that a still start's mean is weighed
-    #: against (:func:`combine_bias_priors`); None takes the mean as the bias, as for raw
-    #: input. Of a corrected rate the mean measures mostly white noise: on the simulator's
-    #: (exact correction) room loop, 60 s, the mean as the bias put the yaw 1.4 deg off.
-    corrected_gyro_bias_sigma: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.scheme not in SCHEMES:
-            raise ValueError(f"scheme must be one of {SCHEMES}, not {self.scheme!r}")
 
 
 @dataclass

@@ -16,12 +16,12 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from iloco.odometry.settings import DEFAULT_CONFIDENCE_WEIGHTS
 from iloco.types import Intrinsics
 
 FloatArray = NDArray[np.float32]
 
 #: Weight of each LiDAR confidence value (0 none, 1 doubtful, 2 good).
-DEFAULT_CONFIDENCE_WEIGHTS = (0.0, 0.3, 1.0)
 
 
 def jit_cached(fn):

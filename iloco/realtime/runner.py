@@ -25,7 +25,7 @@ import numpy as np
 from iloco.odometry.base import PoseEstimate
 from iloco.phone.live import LiveSession
 from iloco.phone.server import ServerConfig, ServerThread
-from iloco.run import FRONT_ENDS, RunResult, SlamLoop, make_front_end
+from iloco.run import FRONT_ENDS, RunResult, SlamLoop, configured, make_front_end
 from iloco.sinks import Finished, Sink
 from iloco.types import Trajectory
 
@@ -164,9 +164,11 @@ class LiveRunner:
     def session_estimates(self, live: LiveSession) -> Generator[PoseEstimate, None, LiveResult]:
         """Run the SLAM on one session, yielding each estimate as it is made; when the
         session ends, write its outputs and return its :class:`LiveResult`."""
-        odometry = make_front_end(self.mode, live.metadata, self.slam_config)
+        config = configured(self.slam_config, self.mode, live.metadata)
+        config = config.model_copy(update={"source": {"spec": "live phone session"}})
+        odometry = make_front_end(self.mode, live.metadata, config)
         sinks = self.make_sinks(live) if self.make_sinks is not None else []
-        loop = SlamLoop(odometry, self.mode, sinks)
+        loop = SlamLoop(odometry, self.mode, sinks, config)
         for sink in sinks:
             start = getattr(sink, "start", None)
             if callable(start):

@@ -9,7 +9,8 @@ from wall_views import K, wall_view
 
 from iloco.geometry import invert_pose
 from iloco.odometry import TrackingState
-from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, config_for_source, view_overlap
+from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, view_overlap
+from iloco.odometry.settings import config_for_source
 from iloco.types import RgbdFrame
 
 

@@ -18,7 +18,8 @@ from iloco.odometry.features import (
     match,
     match_candidates,
 )
-from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, config_for_source, depth_at
+from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig, depth_at
+from iloco.odometry.settings import config_for_source
 from iloco.types import Intrinsics, RgbdFrame
 
 

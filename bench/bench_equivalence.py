@@ -1,0 +1,155 @@
+"""Before and after a restructuring: do the trajectories stay byte for byte the same?
+
+Runs ``iloco run`` in every mode on the simulator's scenarios and on every folder of
+``../shared/data`` (skipping what is absent, saying so), and records the SHA-256 of each
+trajectory file in ``DIR/manifest.json``. ``--compare BASE`` then sets every case beside the
+same case of an earlier manifest: byte-identical, or the largest difference of any number in
+the file (a changed summation order shows as ~1e-12, a changed result as much more).
+
+Each case runs in its own ``iloco`` process, so that the code under test is whatever
+``python -m iloco`` imports: point ``PYTHONPATH`` at a worktree of the old commit to record
+the baseline.
+
+    git worktree add /tmp/base HEAD
+    PYTHONPATH=/tmp/base python bench/bench_equivalence.py --out /tmp/eq-base
+    python bench/bench_equivalence.py --out /tmp/eq-new --compare /tmp/eq-base
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("ILOCO_SHARED_DATA", ROOT.parent / "shared" / "data"))
+FILES = ("trajectory.tum", "trajectory_online.tum")
+
+#: (name, source, mode, source options). The simulator's cases are short enough for a
+#: restructuring's every step; ``--full`` adds bench_fused's 60 s room loop.
+SIM_CASES = [
+    ("room-20-fused", "sim:room-loop", "fused", ["duration=20", "timing=app"]),
+    ("room-20-vo", "sim:room-loop", "vo", ["duration=20"]),
+    ("room-20-icp", "sim:room-loop", "icp", ["duration=20"]),
+    ("room-20-imu", "sim:room-loop", "imu", ["duration=20", "timing=app"]),
+    ("textureless-10-vo", "sim:textureless", "vo", ["duration=10"]),
+    ("textureless-10-fused", "sim:textureless", "fused", ["duration=10"]),
+    ("fast-turns-10-vo", "sim:fast-turns", "vo", ["duration=10"]),
+    ("fast-turns-10-fused", "sim:fast-turns", "fused", ["duration=10"]),
+]
+FULL_CASES = [("room-60-fused", "sim:room-loop", "fused", ["duration=60", "timing=app"])]
+#: folder -> the modes it can run (the modes whose inputs it has).
+SHARED_CASES = {
+    "iphone-stray-16s": ["fused", "icp", "imu"],
+    "iphone-3dscanner-head": ["vo", "icp"],
+    "iphone-arkit-imu-44s": ["imu"],
+    "euroc-v1_01-micro": ["fused", "vo", "imu"],
+    "kinect-rgbd-5": ["vo", "icp"],
+}
+
+
+def cases(full: bool) -> list[tuple[str, str, str, list[str]]]:
+    out = list(SIM_CASES) + (FULL_CASES if full else [])
+    for folder, modes in SHARED_CASES.items():
+        path = SHARED / folder
+        if not path.exists():
+            print(f"skip {folder}: {path} is absent")
+            continue
+        out += [(f"{folder}-{mode}", str(path), mode, []) for mode in modes]
+    return out
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def numbers(path: Path) -> list[list[float]]:
+    rows = (line.split() for line in path.read_text().splitlines() if not line.startswith("#"))
+    return [[float(x) for x in row] for row in rows if row]
+
+
+def largest_difference(a: Path, b: Path) -> float:
+    """The largest difference of any number of two TUM files; inf when their shapes differ."""
+    ra, rb = numbers(a), numbers(b)
+    if len(ra) != len(rb) or any(len(x) != len(y) for x, y in zip(ra, rb, strict=True)):
+        return float("inf")
+    pairs = (zip(x, y, strict=True) for x, y in zip(ra, rb, strict=True))
+    return max((abs(u - v) for row in pairs for u, v in row), default=0.0)
+
+
+def run_case(out: Path, source: str, mode: str, options: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "iloco", "run", source, "--mode", mode, "--out", str(out)]
+    for option in options:
+        cmd += ["-o", option]
+    t0 = time.perf_counter()
+    # Not from the checkout: ``python -m`` puts the working folder first on the path, which
+    # would shadow a PYTHONPATH pointing at another commit.
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=out.parent)
+    result = {"cmd": cmd[1:], "rc": proc.returncode, "wall_s": time.perf_counter() - t0}
+    if proc.returncode:
+        result["stderr_tail"] = proc.stderr[-2000:]
+    result["files"] = {name: sha256(out / name) for name in FILES if (out / name).exists()}
+    return result
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--compare", type=Path, help="a manifest folder of an earlier run")
+    ap.add_argument("--full", action="store_true", help="add the 60 s room loop (fused)")
+    ap.add_argument("--only", nargs="*", help="case names to run")
+    args = ap.parse_args()
+    args.out = args.out.resolve()
+    args.out.mkdir(parents=True, exist_ok=True)
+    code = subprocess.run(
+        [sys.executable, "-c", "import iloco; print(iloco.__file__)"],
+        capture_output=True,
+        text=True,
+        cwd=args.out.parent,
+        check=True,
+    ).stdout.strip()
+    print(f"code under test: {code}")
+    manifest: dict[str, dict] = {"_code": {"files": {}, "path": code}}
+    for name, source, mode, options in cases(args.full):
+        if args.only and name not in args.only:
+            continue
+        manifest[name] = run_case(args.out / name, source, mode, options)
+        print(f"{name:32s} rc={manifest[name]['rc']} {manifest[name]['wall_s']:6.1f} s", flush=True)
+    (args.out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    if args.compare is None:
+        return
+    base = json.loads((args.compare / "manifest.json").read_text())
+    worst = 0.0
+    print(f"\n{'case':32s} {'file':24s} result")
+    for name, result in manifest.items():
+        if name.startswith("_"):
+            continue
+        if name not in base:
+            print(f"{name:32s} {'':24s} not in the baseline")
+            continue
+        for file, digest in result["files"].items():
+            before = base[name]["files"].get(file)
+            if before == digest:
+                verdict = "byte-identical"
+            elif before is None:
+                verdict = "new file"
+            else:
+                diff = largest_difference(args.compare / name / file, args.out / name / file)
+                worst = max(worst, diff)
+                verdict = f"differs by {diff:.3g}"
+            print(f"{name:32s} {file:24s} {verdict}")
+        missing = set(base[name]["files"]) - set(result["files"])
+        for file in sorted(missing):
+            print(f"{name:32s} {file:24s} missing now")
+            worst = float("inf")
+    print(f"\nlargest difference: {worst:.3g}")
+    (args.out / "comparison.json").write_text(json.dumps({"largest_difference": worst}) + "\n")
+
+
+if __name__ == "__main__":
+    main()

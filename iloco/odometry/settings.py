@@ -1,0 +1,391 @@
+"""The front ends' settings: plain frozen dataclasses, light to import.
+
+Each is a section of the one configuration tree (:class:`iloco.config.SlamConfig`: ``vo``,
+``icp``, ``imu_odometry``), validated there by pydantic (``__pydantic_config__``: unknown
+keys are errors), so that YAML reaches every knob. What each default was measured against
+is in ``docs/tuning.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from pydantic import ConfigDict
+
+from iloco.geometry import IMU_SCHEMES
+
+#: Unknown keys in a YAML section are errors: a typo must not pass silently.
+_STRICT = ConfigDict(extra="forbid")
+ROBUST_KERNELS = ("huber", "tukey", "none")
+#: Weights of LiDAR confidence 0, 1, 2 (0 drops the pixel).
+DEFAULT_CONFIDENCE_WEIGHTS = (0.0, 0.3, 1.0)
+
+
+@dataclass(frozen=True)
+class OrbConfig:
+    """How many ORB features to find and how to spread them."""
+
+    __pydantic_config__ = _STRICT
+
+    #: Target number of features per picture.
+    n_features: int = 1000
+    #: Grid (columns, rows) over the picture; each cell keeps at most its share of features.
+    grid: tuple[int, int] = (8, 6)
+    scale_factor: float = 1.2
+    n_levels: int = 6
+    #: FAST threshold, tuned once so that one pass finds corners even in quiet cells (the
+    #: simulator's soft textures and real walls); the per-cell cap trims the busy ones.
+    #: A second, masked pass at a lower threshold cost a whole second detection.
+    fast_threshold: int = 7
+    #: A safety bound on the corners ORB returns before the grid trims them, far above what
+    #: a 640-wide picture has at ``fast_threshold`` (~2k simulated, ~8k real), so that
+    #: ORB's global cut never lets busy cells crowd quiet ones out.
+    max_candidates: int = 30000
+    edge_threshold: int = 19
+    #: Local contrast equalisation (CLAHE clip limit; None: off) before detection, so that
+    #: soft, low-contrast textures still give FAST corners. Descriptors are then computed
+    #: on the same equalised picture in every frame, so they stay comparable.
+    clahe_clip: float | None = 2.0
+    clahe_tiles: tuple[int, int] = (8, 8)
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Matching knobs: Lowe's ratio, the mutual check, and a hard Hamming cut-off."""
+
+    __pydantic_config__ = _STRICT
+
+    ratio: float = 0.8
+    mutual: bool = True
+    max_distance: int = 80
+    #: LSH index: tables, key bits, multi-probe level; ``checks`` at query time.
+    lsh_tables: int = 6
+    lsh_key_size: int = 12
+    lsh_probe_level: int = 1
+    checks: int = 32
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """Knobs of one alignment. Distances in metres."""
+
+    __pydantic_config__ = _STRICT
+
+    #: Pyramid levels (finest first: 1 = full resolution only).
+    levels: int = 3
+    #: Gauss-Newton iterations per level, coarsest level first.
+    iterations: tuple[int, ...] = (6, 5, 4)
+    #: Correspondence gate (m) at the finest level; each coarser level doubles it.
+    max_distance: float = 0.05
+    #: Largest angle between matched normals.
+    max_normal_angle_deg: float = 30.0
+    #: "huber", "tukey" or "none", with its scale in metres of point-to-plane residual.
+    robust: str = "huber"
+    robust_scale: float = 0.01
+    #: Use every ``stride``-th pixel (in u and v) of the current frame at the finest level.
+    stride: int = 2
+    #: Weights of LiDAR confidence 0, 1, 2; 0 drops the pixel.
+    confidence_weights: tuple[float, float, float] = DEFAULT_CONFIDENCE_WEIGHTS
+    min_depth: float = 0.1
+    max_depth: float = 6.0
+    #: Edge-preserving smoothing of the depth before points and normals (pixels; 0: none).
+    smooth_radius: int = 2
+    #: Pixels this close (at the finest level) to a depth edge or hole are not matched.
+    edge_radius: int = 0
+    #: Tangents of the normals are averaged over this many pixels (finest level; halved per
+    #: level): noisy LiDAR normals otherwise invent constraints along flat surfaces.
+    normal_radius: int = 2
+    #: 2x2-bin the depth map this many times before the finest level (0: full resolution).
+    decimate: int = 0
+    #: A direction whose unit-free eigenvalue (fraction of the total weight) is below this
+    #: is degenerate: not solved for, kept at the initial guess.
+    degenerate_eigen: float = 0.002
+    #: Standard deviation reported in degenerate directions (m, and m at the median depth
+    #: for rotations).
+    degenerate_sigma: float = 1.0
+    #: Neighbouring pixels are not independent measurements: the covariance is inflated by
+    #: this factor (roughly the number of pixels per independent LiDAR sample).
+    covariance_inflation: float = 100.0
+    #: Fewer inlier pairs than this at the finest level: the alignment failed.
+    min_inliers: int = 200
+    #: Stop a level when the update is below this (rad, and m).
+    converged: float = 1e-5
+
+    def __post_init__(self) -> None:
+        if self.robust not in ROBUST_KERNELS:
+            raise ValueError(f"robust must be one of {ROBUST_KERNELS}, not {self.robust!r}")
+        if self.levels < 1 or len(self.iterations) < self.levels:
+            raise ValueError("need one iteration count per pyramid level")
+
+
+#: ICP for consecutive frames of a dense stream (30-60 Hz): 2x2-binned depth, every binned
+#: pixel, lighter smoothing (see docs/tuning.md).
+ODOMETRY_ICP = IcpConfig(decimate=1, stride=1, smooth_radius=1, normal_radius=1)
+
+
+@dataclass(frozen=True)
+class IcpOdometryConfig:
+    """Knobs of :class:`DepthIcpOdometry`."""
+
+    __pydantic_config__ = _STRICT
+
+    icp: IcpConfig = ODOMETRY_ICP
+    #: Skip frames closer than this (s) to the last processed one (0: use every frame).
+    min_frame_interval: float = 0.0
+    #: New keyframe past this distance (m) or angle (deg) from the current one...
+    keyframe_distance: float = 0.15
+    keyframe_angle_deg: float = 8.0
+    #: ... or when fewer than this fraction of the frame's points found a partner.
+    keyframe_overlap: float = 0.5
+    #: Time (s) over which the constant-velocity model's velocity is measured.
+    velocity_window: float = 0.1
+    #: The predicted velocity fades with this time constant (s; 0: constant velocity).
+    velocity_decay_s: float = 0.5
+    #: The motion prior: how far (std) the velocity may change between processed frames
+    #: (m/s and rad/s); the prediction then holds to ``sigma * dt``. 0 turns the prior off
+    #: (the prediction is then only the starting guess and the value in degenerate
+    #: directions).
+    prior_speed_sigma: float = 0.3
+    prior_rate_sigma: float = 0.5
+    #: An ICP correction (vs the prediction) beyond these is implausible: the frame is LOST.
+    max_correction_m: float = 0.15
+    max_correction_deg: float = 10.0
+
+
+@dataclass(frozen=True)
+class ImuOdometryConfig:
+    """Knobs of :class:`ImuOdometry`."""
+
+    __pydantic_config__ = _STRICT
+
+    scheme: str = "rotating"
+    #: Seconds at the start used to find the attitude and the gyro bias (raw input), and the
+    #: gyro bias (gravity-removed input, whose rates are already bias-corrected: only if still).
+    init_seconds: float = 1.0
+    #: The start counts as still when the gyro's std is below this (rad/s) and the force's
+    #: magnitude varies by less than ``still_accel_std`` (m/s^2).
+    still_gyro_std: float = 0.02
+    still_accel_std: float = 0.15
+    #: An interval longer than this many times the typical one is a gap.
+    gap_factor: float = 1.5
+    #: Intervals longer than this (s) are not integrated (the sample is dropped, the pose
+    #: held); they say that the IMU stream stopped, not that a sample was lost.
+    max_interval: float = 0.5
+    #: Known biases, subtracted from every sample (rad/s, m/s^2), added to any estimated.
+    gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: For gravity-removed input, whose rate the device has already corrected: the sigma
+    #: (rad/s) of what is left of its bias, the prior that a still start's mean is weighed
+    #: against (:func:`combine_bias_priors`); None takes the mean as the bias, as for raw
+    #: input. Of a corrected rate the mean measures mostly white noise: on the simulator's
+    #: (exact correction) room loop, 60 s, the mean as the bias put the yaw 1.4 deg off.
+    corrected_gyro_bias_sigma: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.scheme not in IMU_SCHEMES:
+            raise ValueError(f"scheme must be one of {IMU_SCHEMES}, not {self.scheme!r}")
+
+
+@dataclass(frozen=True)
+class RgbdVoConfig:
+    """The knobs of the RGB-D front end (defaults suit 640x360 colour + 320x180 depth)."""
+
+    __pydantic_config__ = _STRICT
+
+    orb: OrbConfig = field(default_factory=OrbConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    #: Pictures wider than this are shrunk before ORB (a 1920x1440 JPEG costs 9x more).
+    max_width: int = 640
+    #: Depth accepted at a keypoint (m), and the LiDAR confidence it needs (0, 1 or 2).
+    min_depth: float = 0.1
+    max_depth: float = 8.0
+    min_confidence: int = 1
+    #: A keypoint whose 3x3 depth neighbourhood spreads by more than this fraction of its
+    #: depth sits on an edge, where colour and depth disagree: no depth there.
+    depth_edge: float = 0.04
+    #: Depth noise model for weighting (m): sigma = a + b * z.
+    depth_sigma: tuple[float, float] = (0.005, 0.01)
+    #: RANSAC 3D-3D inlier distance (m): a + b * z.
+    ransac_threshold: tuple[float, float] = (0.02, 0.02)
+    ransac_iterations: int = 200
+    #: PnP-RANSAC and inlier threshold in pixels of the working picture.
+    pnp_threshold_px: float = 3.0
+    pnp_iterations: int = 100
+    sigma_px: float = 1.0
+    #: Huber threshold, in sigmas.
+    huber: float = 2.0
+    refine_iterations: int = 8
+    #: Guided matching: match only within this window (px) around the predicted position.
+    guided: bool = True
+    gate_px: float = 30.0
+    #: Fewer inliers than this (or fewer features) is a tracking failure.
+    min_inliers: int = 20
+    min_features: int = 60
+    #: Motion faster than this between consecutive estimates is implausible (None: no check).
+    max_speed: float | None = 4.0
+    max_angular_rate: float | None = 8.0
+    #: A visual pose from fewer inliers than this is checked against depth ICP, and replaced
+    #: by ICP's when the two differ by more than ``weak_chi2`` (chi-square, 6 dof, in their
+    #: combined covariance). A threshold on the distance from the prediction instead
+    #: (an earlier rule) also overruled good vision on the textured room loop.
+    #: Measured side by side (60 s VO, ATE room-loop app stamps / textureless): 150 inliers
+    #: 4.31 / 78.6 cm, 100 4.29 / 70.8, 70 4.29 / 67.0, 40 4.29 / 56.2 (3D Scanner App:
+    #: 3.43 cm at 70-150, 3.05 at 40); fewer checks are also cheaper (each is a whole ICP).
+    weak_inliers: int = 40
+    weak_chi2: float = 22.5
+    #: When ICP from the prediction disagrees with a weak visual pose, ICP is also run from
+    #: the visual pose: a wide step outside ICP's basin (Kinect: 0.4 m, 25 deg, the motion
+    #: model's prior pinning ICP near the prediction) overruled correct vision.
+    weak_check_from_vision: bool = True
+    #: A visual pose from fewer inliers than this is solved again together with depth ICP
+    #: (:mod:`iloco.odometry.joint`: reprojection and point-to-plane residuals in one robust
+    #: Gauss-Newton), so that the wall's depth fixes the directions a few clustered texture
+    #: patches leave loose (0: never). Measured (60 s VO, ATE textureless / room loop):
+    #: 0 (off) 56.2 / 4.6 cm; 150 13.4 / 2.5 cm; every visual frame 13.4 cm, at more cost.
+    joint_inliers: int = 150
+    #: ICP's finest pyramid levels the joint solve uses (it starts from the visual pose,
+    #: already close: the coarsest levels' wide gates are not needed).
+    joint_levels: int = 3
+    #: Weight of the depth residuals in the joint solve, on top of ICP's own (which inflates
+    #: the variance of neighbouring pixels, not independent, ``covariance_inflation``).
+    #: 10 gave 13.0 cm on the textureless 60 s run (1: 13.4), within run-to-run noise.
+    joint_depth_weight: float = 1.0
+    #: New keyframe when the inliers fall below this fraction of those of the first frame
+    #: tracked against the keyframe (how much of what it could see is still in view) ...
+    #: Each new keyframe adds its own error: 0.5 and 60 (from 0.6 and 80) cut the room
+    #: loop's keyframes from 267 to 181 in 60 s and its ATE from 5.4 to 4.6 cm.
+    keyframe_overlap: float = 0.5
+    #: ... or fewer inliers than this, or the camera moved/turned/waited this far from it.
+    keyframe_min_inliers: int = 60
+    #: ... but on weak texture (a keyframe first tracked with few inliers) fewer than
+    #: ``keyframe_min_inliers`` makes a new keyframe only once the inliers also fell below
+    #: this fraction of the first frame's (None: always): otherwise every weak frame became
+    #: a keyframe, each adding its error to the chain. Textureless 60 s VO ATE: None
+    #: 13.0 cm (392 keyframes), 0.8 11.4 (312), 0.6 12.2 (272); with
+    #: ``degenerate_velocity_mean_tau`` 4 s: None 11.0, 0.8 10.3, 0.9 9.3 (322).
+    keyframe_weak_overlap: float | None = 0.9
+    keyframe_translation: float = 0.3
+    keyframe_rotation_deg: float = 15.0
+    keyframe_interval: float = 3.0
+    #: Lost this long (s): start a new keyframe at the predicted pose and go on from there.
+    reinit_after: float = 1.0
+    #: The prediction's velocity decays with this time constant (s) while tracking is lost.
+    lost_velocity_decay: float = 0.3
+    #: After a degenerate fallback alignment the prediction's velocity decays with this time
+    #: constant (s; 0: not at all): the unseen directions were predicted, not measured ...
+    #: Textureless 60 s VO ATE (with the joint solve): 0.3 s 18.5 cm, 1.0 s 24.1, none 57.0,
+    #: 0.1 s 14.8, 0.03 s 15.3; 0.1 s in the free directions only 13.4 (0.3 s 15.7; toward
+    #: the mean velocity of the last 0.5 s instead of rest: 18.8).
+    degenerate_velocity_decay: float = 0.1
+    #: ... only in the directions the alignment left free (its covariance says which),
+    #: not in those it measured (e.g. the walk toward the wall, the turn).
+    degenerate_decay_free_only: bool = True
+    #: ... toward the mean velocity of the frames that measured it (non-degenerate ones;
+    #: exponential, this time constant in s; 0: toward rest). A walk's forward speed
+    #: holds through a plain wall, while its gait's sway (period ~0.5 s) averages out.
+    #: Textureless 60 s VO ATE (first 30 s / 60 s; with ``keyframe_weak_overlap`` 0.8):
+    #: rest 7.4 / 11.4 cm, 2 s 4.1 / 11.9, 4 s 4.2 / 10.3, 8 s 10.5 (0.9: 4 s 3.6 / 9.3;
+    #: room loop 1.24 -> 1.21 cm, fast turns 1.37 -> 1.38 cm; without it: rest
+    #: 8.2 / 13.0, 1 s 5.7 / 13.6, 2 s 5.0 / 11.7, 4 s 11.0). What is left is the turn
+    #: about the plain wall's normal (the roll of a camera facing it; the simulated walk
+    #: wobbles +-1.5 deg), predicted, not measured: 0.3-2 deg per plain-wall stretch, a
+    #: tilt in the world, which over 60 s outweighs the position error.
+    degenerate_velocity_mean_tau: float = 4.0
+    #: The velocity of a step from a degenerate pose, in the directions that alignment left
+    #: free, is the mean velocity above (the fade's target), not the step: the step is
+    #: mostly the correction of what was predicted (one frame taking back 1 deg of roll
+    #: is 30 deg/s, which the next degenerate frames carried on), and between two
+    #: degenerate frames it is the prediction itself. So on a plain wall the free
+    #: directions move with the mean velocity from the second degenerate frame on.
+    #: Simulated (true stamps; VO ATE / drift per metre), off -> on: textureless 60 s
+    #: 14.8 -> 8.9 cm, 2.59 -> 2.49 %; textureless seed 1, 30 s: 7.1 -> 6.5 cm,
+    #: 1.77 -> 2.00 %; room loop 60 s 1.50 cm, 0.53 % and fast turns 60 s 1.38 cm (no
+    #: degenerate frames: unchanged); 3D Scanner App 2.19 -> 2.18 cm. Applied only when
+    #: the new pose is not degenerate itself: 11.2 cm on the textureless 60 s.
+    correction_not_velocity: bool = True
+    #: ... and the first degenerate pose after measured ones is moved, in its free
+    #: directions, to where the mean velocity puts it (ICP kept the prediction there,
+    #: which carried the last frame's velocity, noisy, on). With the rule above, off -> on:
+    #: textureless 60 s 8.9 -> 8.1 cm, 2.49 -> 2.41 %; seed 1, 30 s 6.5 -> 5.7 cm,
+    #: 2.00 -> 1.97 %.
+    degenerate_mean_at_once: bool = True
+    #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
+    #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
+    fallback_speed_sigma: float = 0.3
+    fallback_rate_sigma: float = 0.5
+    #: While the fallback tracks, the keyframe is kept until the camera moved/turned this far
+    #: from it (a new keyframe per frame would add each frame's error up).
+    fallback_keyframe_translation: float = 0.15
+    fallback_keyframe_rotation_deg: float = 8.0
+    fallback_keyframe_interval: float = 1.0
+    #: Scale on the reported covariance (keyframe tracking is not independent per frame).
+    covariance_scale: float = 1.0
+    #: A new keyframe (tracked against the previous one) is also tracked against this many
+    #: keyframes before that, and its pose fused from all the measurements (information-
+    #: weighted; one further than ``anchor_chi2`` from the first is left out): each keyframe
+    #: then no longer adds its one step's error to the chain alone. 0: off.
+    #: Measured side by side (60 s room loop, VO, ATE / drift per metre; CPU per keyframe on
+    #: a loaded 2-core machine whose frame median was 40 ms): 0 anchors 2.52 cm / 1.14 %,
+    #: 1: 1.24 cm / 0.76 % (28 ms), 2: 0.96 cm / 0.75 % (48 ms), 4: 0.75 cm / 0.60 %.
+    keyframe_anchors: int = 1
+    anchor_chi2: float = 22.5
+    #: The anchors' tracks solved jointly with depth ICP as weak tracks are (``joint_inliers``).
+    anchor_joint: bool = True
+    #: Relocalisation: when vision fails against the keyframe (too few matches or inliers,
+    #: no pose hypothesis), the frame is tracked against the previous tracked frame and then
+    #: the last ``relocalise_keyframes`` keyframes (newest first) before the fallback gets it
+    #: or the frame is lost; the first that tracks makes this frame a keyframe (the old one
+    #: no longer overlaps it). Wide baselines need it: a frame tracked but not made a
+    #: keyframe leaves the next one matched against a view it barely overlaps.
+    relocalise: bool = True
+    relocalise_keyframes: int = 2
+    #: Guided matching window (px) when the caller gives a rotation hint (the gyro's rotation
+    #: since the previous frame): the prediction is then wrong only by the translation.
+    #: Fast-turns 60 s VO ATE (bench/bench_vo_gyro.py): no hint 1.39 cm; hint with 20 px
+    #: 1.41 cm (inliers p10 80); hint with 30 px 1.09 cm (p10 75). No losses in any.
+    hint_gate_px: float = 30.0
+    #: A relocalised track replaces the keyframe: it needs this many inliers (weak ones
+    #: would make every frame on a plain wall a keyframe, each adding its error).
+    relocalise_min_inliers: int = 60
+    #: Dense retry: a frame that vision cannot track against its keyframe nor relocalise is
+    #: detected again with this many times ``orb.n_features``, and so is the keyframe (once
+    #: per keyframe, kept), and tracked once more before the fallback or a loss (<= 1: off).
+    #: A wide baseline leaves a small overlap, whose share of a capped detection can fall
+    #: below ``min_inliers`` (Kinect, 0.7 m steps: 14-18 inliers at 1000 features, 49-217
+    #: at 3000). Too many more features also hurt: unguided matching's ratio test then
+    #: drops true matches among similar descriptors (Kinect: tracking fails from 3500 on).
+    #: A frame the retry tracks becomes the keyframe (the old one does not track it at the
+    #: configured count, so neither would the next frames).
+    retry_features_factor: float = 3.0
+    #: ... only when the frame's detection reached this fraction of ``orb.n_features``
+    #: (the grid's caps were full: there are more corners to find; a plain wall's picture
+    #: has no more to give) ...
+    retry_min_fill: float = 0.9
+    #: ... and at most this many failed retries per keyframe (a stretch of frames on weak
+    #: texture the fallback tracks against one keyframe pays for one dense detection, not
+    #: one per frame).
+    retry_max_failures: int = 1
+    #: ... and a retry's pose counts only when it puts at most this fraction of the
+    #: keyframe's map points in the picture: the view has moved on, which is what more
+    #: features make up for. With the view still in the picture, vision failed on weak
+    #: texture, where more features are fainter corners and their poses worse than depth
+    #: ICP's (simulated textureless walk: overlap 0.8-1.0 and up to 11 cm / 4.8 deg off in
+    #: one step, which made the ATE worse; Kinect wide steps: 0.37-0.42).
+    retry_max_overlap: float = 0.7
+    #: The dense retry also when depth ICP overrules a weak visual pose (``weak_inliers``);
+    #: its pose then stands only when it is not weak itself.
+    retry_weak: bool = True
+
+
+def config_for_source(metadata: dict | None, config: RgbdVoConfig | None = None) -> RgbdVoConfig:
+    """``config`` (the defaults when None) as a source's metadata needs it.
+
+    Frame times a source invents (``timing: "nominal"``, e.g. frame i at i / 30 s for a
+    folder of numbered images) say nothing of how fast the camera moved between frames:
+    the speed and turn-rate checks (``max_speed``, ``max_angular_rate``) are then off,
+    or every wide step (Kinect: 0.7 m "in 1/30 s", 21 m/s) would be called implausible.
+    """
+    config = config or RgbdVoConfig()
+    if metadata is not None and str(metadata.get("timing", "")).lower() == "nominal":
+        config = replace(config, max_speed=None, max_angular_rate=None)
+    return config
