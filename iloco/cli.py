@@ -402,17 +402,22 @@ def run_command(
     source: str = typer.Argument(
         ..., help="A recording, dataset folder, KIND:PATH or sim:SCENARIO."
     ),
-    mode: str = typer.Option(
-        "fused",
+    mode: str | None = typer.Option(
+        None,
         "--mode",
-        help="fused (visual front end + IMU in GTSAM), imu, vo (RGB-D, ICP fallback) or icp.",
+        help="fused (visual front end + IMU in GTSAM), imu, vo (RGB-D, ICP fallback) or icp "
+        "[default: the --config's mode, else fused].",
     ),
     out: Path = typer.Option(Path("iloco-run"), "--out", help="Folder for the outputs."),
     option: list[str] = typer.Option(
         [], "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. duration=20."
     ),
     config: Path | None = typer.Option(
-        None, "--config", "-c", help="YAML overlay of the fused mode's settings."
+        None,
+        "--config",
+        "-c",
+        help="YAML overlay of the settings (any part of a run's config.yaml; a whole one "
+        "runs that run again, its source options included).",
     ),
     viewer: str | None = typer.Option(
         None, "--viewer", help="Stream the run to rerun: web, native or rrd:FILE (comma-separated)."
@@ -425,8 +430,9 @@ def run_command(
     """Estimate the camera trajectory of a source with one front end, and score it.
 
     Writes trajectory.tum (camera poses, capture time on the IMU clock), trajectory.kitti,
-    run.json, and where the source has a reference: reference.tum, metrics.json and eval.png.
-    The fused mode also writes trajectory_online.tum, timings.json and config.yaml.
+    run.json, config.yaml (every setting, and the source's options: `--config` it to run
+    again), and where the source has a reference: reference.tum, metrics.json and eval.png.
+    The fused mode also writes trajectory_online.tum and timings.json.
 
     **Examples**
 
@@ -434,22 +440,30 @@ def run_command(
     - `iloco run ~/stray/2024-05-01 --mode icp --out runs/stray`
     - `iloco run iphone-arkit-imu-44s/ --mode imu -o imu=fused`
     - `iloco run session.mcap --viewer web --publish jsonl`
+    - `iloco run sim:room-loop --config runs/room/config.yaml --out runs/again`
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from iloco.config import SlamConfig, SourceConfig
     from iloco.eval.table import print_evaluation
     from iloco.run import FRONT_ENDS, run_source
     from iloco.sources import SourceError
-    from iloco.sources.registry import open_source
+    from iloco.sources.registry import open_source, resolved_options
 
+    slam_config = _load_slam_config(config) or SlamConfig()
+    mode = mode or slam_config.mode
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
-    slam_config = _load_slam_config(config)
     make_sinks = _sink_factory(viewer, publish, output_host)
+    options = _loader_options(option)
+    if slam_config.source.spec == source:  # the same source again: its options, then ours
+        options = {**slam_config.source.options, **options}
     try:
-        src = open_source(source, **_loader_options(option))
+        src = open_source(source, **options)
+        recorded = SourceConfig(spec=source, options=resolved_options(source, **options))
     except SourceError as err:
         _fail(str(err))
+    slam_config = slam_config.model_copy(update={"source": recorded})
     sinks = make_sinks() if make_sinks is not None else None
     columns = (
         TextColumn("{task.description}"),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iloco.config import MODES, SlamConfig, for_source, write_config
+from iloco.config import MODES, SlamConfig, SourceConfig, for_source, write_config
 from iloco.eval import Evaluation, evaluate
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
 from iloco.pipeline import prefetched
@@ -243,7 +243,7 @@ def run_source(
     """
     config = configured(config, mode, source.metadata)
     if config.source.spec is None:
-        config = config.model_copy(update={"source": {"spec": source.name, "options": {}}})
+        config = config.model_copy(update={"source": SourceConfig(spec=source.name)})
     odometry = front_end or make_front_end(mode, source.metadata, config)
     loop = SlamLoop(odometry, mode, sinks, config)
     for event in _events(source, odometry, prefetch):

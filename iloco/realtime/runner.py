@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from iloco.config import SourceConfig
 from iloco.odometry.base import PoseEstimate
 from iloco.phone.live import LiveSession
 from iloco.phone.server import ServerConfig, ServerThread
@@ -165,7 +166,7 @@ class LiveRunner:
         """Run the SLAM on one session, yielding each estimate as it is made; when the
         session ends, write its outputs and return its :class:`LiveResult`."""
         config = configured(self.slam_config, self.mode, live.metadata)
-        config = config.model_copy(update={"source": {"spec": "live phone session"}})
+        config = config.model_copy(update={"source": SourceConfig(spec="live phone session")})
         odometry = make_front_end(self.mode, live.metadata, config)
         sinks = self.make_sinks(live) if self.make_sinks is not None else []
         loop = SlamLoop(odometry, self.mode, sinks, config)

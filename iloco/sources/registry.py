@@ -68,6 +68,17 @@ def detect_kind(path: str | Path) -> str:
     raise SourceError(f"{path}: not a folder iloco can read (looked for: {looked_for})")
 
 
+def resolved_options(path_or_spec: str | Path, **options) -> dict:
+    """The options a source was opened with, as a run's config.yaml records them: every
+    simulator option of a ``sim:`` source (defaults included), else those given."""
+    kind, _, rest = str(path_or_spec).partition(":")
+    if kind == "sim":
+        from iloco.sources.sim import resolved_sim_options
+
+        return resolved_sim_options(rest or "room-loop", **options)
+    return dict(options)
+
+
 def open_source(path_or_spec: str | Path, **options) -> Source:
     """The source at ``path_or_spec`` ("PATH" or "KIND:PATH"), opened with ``options``."""
     text = str(path_or_spec)

@@ -12,10 +12,14 @@ import json
 import os
 from dataclasses import asdict, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from iloco import __version__
 from iloco.recording import SessionReader
 from iloco.sources.base import SourceError
+
+if TYPE_CHECKING:
+    from iloco.sim.session import SimOptions
 
 
 def cache_dir() -> Path:
@@ -40,9 +44,10 @@ def cache_key(sim: object) -> str:
     return json.dumps({"version": __version__, **options}, sort_keys=True)
 
 
-def open_simulated(scenario: str, **options) -> SessionReader:
-    """The session of ``scenario`` with simulator ``options`` (SimOptions fields)."""
-    from iloco.sim.session import SimOptions, write_session
+def sim_options(scenario: str, **options) -> SimOptions:
+    """The simulator's options for ``scenario``, from the command line's or a config's values
+    (numbers as floats, lists for tuples, yes/no words)."""
+    from iloco.sim.session import SimOptions
 
     known = {f.name for f in fields(SimOptions)}
     unknown = set(options) - known
@@ -54,15 +59,32 @@ def open_simulated(scenario: str, **options) -> SessionReader:
     for key in ("seed", "start_variant", "blur_samples"):
         if key in options:
             options[key] = int(options[key])
+    for key, value in options.items():
+        if isinstance(value, list):  # from YAML: a config.yaml's source options
+            options[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
     if isinstance(options.get("gyro_residual"), str):  # from the command line
         word = options["gyro_residual"].strip().lower()
         if word not in _BOOLEAN_WORDS:
             raise SourceError(f"sim:{scenario}: gyro_residual must be true or false, not {word!r}")
         options["gyro_residual"] = _BOOLEAN_WORDS[word]
     try:
-        sim = SimOptions(scenario=scenario, **options)
+        return SimOptions(scenario=scenario, **options)
     except (TypeError, ValueError) as err:
         raise SourceError(f"sim:{scenario}: {err}") from None
+
+
+def resolved_sim_options(scenario: str, **options) -> dict:
+    """Every simulator option of this session (defaults included), as a config records them."""
+    sim = asdict(sim_options(scenario, **options))
+    del sim["scenario"]
+    return sim
+
+
+def open_simulated(scenario: str, **options) -> SessionReader:
+    """The session of ``scenario`` with simulator ``options`` (SimOptions fields)."""
+    from iloco.sim.session import write_session
+
+    sim = sim_options(scenario, **options)
     key = cache_key(sim)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     folder = cache_dir() / "sim"
