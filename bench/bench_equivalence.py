@@ -43,24 +43,24 @@ SIM_CASES = [
     ("fast-turns-10-fused", "sim:fast-turns", "fused", ["duration=10"]),
 ]
 FULL_CASES = [("room-60-fused", "sim:room-loop", "fused", ["duration=60", "timing=app"])]
-#: folder -> the modes it can run (the modes whose inputs it has).
-SHARED_CASES = {
-    "iphone-stray-16s": ["fused", "icp", "imu"],
-    "iphone-3dscanner-head": ["vo", "icp"],
-    "iphone-arkit-imu-44s": ["imu"],
-    "euroc-v1_01-micro": ["fused", "vo", "imu"],
-    "kinect-rgbd-5": ["vo", "icp"],
+#: folder -> the modes it can run (the modes whose inputs it has), and its loader's options.
+SHARED_CASES: dict[str, tuple[list[str], list[str]]] = {
+    "iphone-stray-16s": (["fused", "icp", "imu"], []),
+    "iphone-3dscanner-head": (["vo", "icp"], []),
+    "iphone-arkit-imu-44s": (["imu"], []),
+    "euroc-v1_01-micro": (["fused", "vo", "imu"], []),
+    "kinect-rgbd-5": (["vo", "icp"], ["fx=518", "fy=519", "cx=325.5", "cy=253.5"]),
 }
 
 
 def cases(full: bool) -> list[tuple[str, str, str, list[str]]]:
     out = list(SIM_CASES) + (FULL_CASES if full else [])
-    for folder, modes in SHARED_CASES.items():
+    for folder, (modes, options) in SHARED_CASES.items():
         path = SHARED / folder
         if not path.exists():
             print(f"skip {folder}: {path} is absent")
             continue
-        out += [(f"{folder}-{mode}", str(path), mode, []) for mode in modes]
+        out += [(f"{folder}-{mode}", str(path), mode, options) for mode in modes]
     return out
 
 
@@ -114,7 +114,10 @@ def main() -> None:
         check=True,
     ).stdout.strip()
     print(f"code under test: {code}")
-    manifest: dict[str, dict] = {"_code": {"files": {}, "path": code}}
+    # A run of some cases (--only) adds them to the folder's manifest.
+    previous = args.out / "manifest.json"
+    manifest: dict[str, dict] = json.loads(previous.read_text()) if previous.exists() else {}
+    manifest["_code"] = {"files": {}, "path": code}
     for name, source, mode, options in cases(args.full):
         if args.only and name not in args.only:
             continue
@@ -127,7 +130,7 @@ def main() -> None:
     worst = 0.0
     print(f"\n{'case':32s} {'file':24s} result")
     for name, result in manifest.items():
-        if name.startswith("_"):
+        if name.startswith("_") or (args.only and name not in args.only):
             continue
         if name not in base:
             print(f"{name:32s} {'':24s} not in the baseline")

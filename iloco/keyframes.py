@@ -1,0 +1,264 @@
+"""The keyframe store: every pose-graph keyframe of the session, outliving the smoother's window.
+
+Local mapping, loop closing, relocalisation, saved maps and the dense map all need the
+keyframes of the whole session, long after the fixed-lag smoother has marginalised them.
+:class:`iloco.slam.Slam` adds one :class:`Keyframe` per pose-graph keyframe: its index (the
+graph's key) and times, its features as the front end handed them out
+(:class:`iloco.estimates.KeyframeSnapshot`: keypoints, ORB descriptors, 3D points in its
+camera), the keyframes it was measured against (covisibility), and its pictures.
+
+**Pose.** A keyframe's pose is read from the pose graph when asked (``pose_of``), so it is
+always the optimised one, however often the graph moves, at no cost per optimisation.
+
+**Cost.** Features stay in memory (about 60 kB for 1000 ORB features with their points); the
+pictures go to disk (:class:`KeyframeImages`: compressed, written on a worker thread, so the
+tracker never waits on the disk), about 0.5 MB per 640x360 colour + 320x180 depth keyframe,
+and come back when asked. :meth:`KeyframeStore.cost` says what the session holds.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import shutil
+import tempfile
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from iloco.estimates import KeyframeSnapshot
+from iloco.types import Intrinsics, RgbdFrame
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger("iloco.keyframes")
+
+
+@dataclass(eq=False)
+class Keyframe:
+    """One pose-graph keyframe.
+
+    ``t``: capture time on the IMU clock (the graph's time); ``stamp``: the frame's stamp as
+    it came (what the front end's references name); ``T_world_from_cam_online``: the pose
+    when it was made (the optimised one is :meth:`KeyframeStore.pose`); features in the
+    working picture's pixels (intrinsics ``K``), empty for a keyframe the front end did not
+    make (the smoother's own spacing) or one without features (depth ICP).
+    """
+
+    index: int
+    t: float
+    stamp: float
+    T_world_from_cam_online: FloatArray
+    K: Intrinsics | None = None
+    keypoints: NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    descriptors: NDArray[np.uint8] = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
+    points_cam: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    #: Keyframes this one was measured against or measured from (indices).
+    covisible: set[int] = field(default_factory=set)
+    #: Whether its pictures are in the image store.
+    has_images: bool = False
+
+    @property
+    def has_features(self) -> bool:
+        return len(self.keypoints) > 0
+
+    def nbytes(self) -> int:
+        """Memory held by its arrays."""
+        arrays = (self.keypoints, self.descriptors, self.points_cam, self.T_world_from_cam_online)
+        return int(sum(a.nbytes for a in arrays))
+
+
+class KeyframeImages:
+    """Keyframes' pictures on disk, written by a worker thread, read back on demand.
+
+    ``folder``: where (a temporary folder, removed by :meth:`close`, when None). A picture
+    asked for before its write is done comes from the write queue, so a read never misses.
+    """
+
+    def __init__(self, folder: str | Path | None = None, compress: bool = True) -> None:
+        self._own = folder is None
+        self.folder = (
+            Path(tempfile.mkdtemp(prefix="iloco-keyframes-")) if folder is None else Path(folder)
+        )
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.compress = compress
+        self._pending: dict[int, RgbdFrame] = {}
+        self._lock = threading.Lock()
+        self._queue: queue.Queue[int | None] = queue.Queue()
+        self._thread = threading.Thread(
+            target=self._write_loop, name="iloco-keyframe-images", daemon=True
+        )
+        self._thread.start()
+        self.bytes_written = 0
+        self.failures = 0
+
+    def path(self, index: int) -> Path:
+        return self.folder / f"keyframe-{index:06d}.npz"
+
+    def put(self, index: int, frame: RgbdFrame) -> None:
+        """Queue ``frame``'s pictures for writing (returns at once)."""
+        with self._lock:
+            self._pending[index] = frame
+        self._queue.put(index)
+
+    def get(self, index: int) -> RgbdFrame:
+        """The keyframe's pictures (and time and intrinsics) as they came."""
+        with self._lock:
+            frame = self._pending.get(index)
+        if frame is not None:
+            return frame
+        with np.load(self.path(index)) as data:
+            k = data["intrinsics"]
+            return RgbdFrame(
+                t=float(data["t"]),
+                intrinsics=Intrinsics(*[float(v) for v in k[:4]], int(k[4]), int(k[5])),
+                colour=data["colour"] if "colour" in data else None,
+                depth=data["depth"] if "depth" in data else None,
+                confidence=data["confidence"] if "confidence" in data else None,
+            )
+
+    def flush(self) -> None:
+        """Wait until every queued picture is on disk."""
+        self._queue.join()
+
+    def close(self) -> None:
+        """Write what is queued, stop the writer, remove a temporary folder."""
+        self._queue.put(None)
+        self._thread.join()
+        if self._own:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+    def _write_loop(self) -> None:
+        while True:
+            index = self._queue.get()
+            try:
+                if index is None:
+                    return
+                with self._lock:
+                    frame = self._pending.get(index)
+                if frame is not None:
+                    self._write(index, frame)
+                with self._lock:
+                    self._pending.pop(index, None)
+            except OSError as err:  # a full disk must not stop the SLAM: keep it in memory
+                self.failures += 1
+                log.warning("keyframe %s: pictures kept in memory, not written: %s", index, err)
+            finally:
+                self._queue.task_done()
+
+    def _write(self, index: int, frame: RgbdFrame) -> None:
+        arrays: dict[str, np.ndarray] = {
+            "t": np.array(frame.t),
+            "intrinsics": _intrinsics(frame.intrinsics),
+        }
+        for name in ("colour", "depth", "confidence"):
+            value = getattr(frame, name, None)
+            if value is not None:
+                arrays[name] = np.asarray(value)
+        path = self.path(index)
+        partial = path.with_suffix(".partial.npz")
+        (np.savez_compressed if self.compress else np.savez)(partial, **arrays)
+        partial.replace(path)
+        self.bytes_written += path.stat().st_size
+
+
+def _intrinsics(K: Intrinsics) -> np.ndarray:
+    return np.array([K.fx, K.fy, K.cx, K.cy, K.width, K.height], dtype=float)
+
+
+class KeyframeStore:
+    """Every pose-graph keyframe of the session (see the module docstring).
+
+    ``pose_of(index)``: the optimised ``T_world_from_cam`` of a keyframe, or None when the
+    graph does not hold it (yet); ``images``: where the pictures go (None: not kept).
+    """
+
+    def __init__(
+        self,
+        pose_of: Callable[[int], FloatArray | None] | None = None,
+        images: KeyframeImages | None = None,
+    ) -> None:
+        self._pose_of = pose_of
+        self.images = images
+        self._keyframes: list[Keyframe] = []
+        self._by_stamp: dict[float, int] = {}
+
+    def __len__(self) -> int:
+        return len(self._keyframes)
+
+    def __iter__(self) -> Iterator[Keyframe]:
+        return iter(self._keyframes)
+
+    def __getitem__(self, index: int) -> Keyframe:
+        kf = self._keyframes[index]  # indices are consecutive from 0, as the graph's keys
+        assert kf.index == index
+        return kf
+
+    def add(
+        self,
+        index: int,
+        t: float,
+        frame: RgbdFrame,
+        T_world_from_cam: FloatArray,
+        snapshot: KeyframeSnapshot | None = None,
+        measured_from: Iterable[float] = (),
+    ) -> Keyframe:
+        """Keep keyframe ``index`` (the next one); ``measured_from``: the stamps of the frames
+        its measurements started from (the front end's reference and anchors)."""
+        if index != len(self._keyframes):
+            raise ValueError(f"keyframe {index} added after {len(self._keyframes) - 1}")
+        kf = Keyframe(index, float(t), float(frame.t), np.array(T_world_from_cam, dtype=float))
+        if snapshot is not None:
+            kf.K = snapshot.K
+            kf.keypoints = np.array(snapshot.keypoints, dtype=np.float32).reshape(-1, 2)
+            kf.descriptors = np.array(snapshot.descriptors, dtype=np.uint8).reshape(-1, 32)
+            kf.points_cam = np.array(snapshot.points_cam, dtype=float).reshape(-1, 3)
+        for stamp in measured_from:
+            other = self._by_stamp.get(float(stamp))
+            if other is not None and other != index:
+                kf.covisible.add(other)
+                self._keyframes[other].covisible.add(index)
+        if self.images is not None:
+            self.images.put(index, frame)
+            kf.has_images = True
+        self._keyframes.append(kf)
+        self._by_stamp[kf.stamp] = index
+        return kf
+
+    def by_stamp(self, stamp: float) -> Keyframe | None:
+        """The keyframe made from the frame stamped ``stamp``, if any."""
+        index = self._by_stamp.get(float(stamp))
+        return None if index is None else self._keyframes[index]
+
+    def pose(self, index: int) -> FloatArray:
+        """Keyframe ``index``'s ``T_world_from_cam``: optimised when the graph holds it."""
+        T = self._pose_of(index) if self._pose_of is not None else None
+        return self._keyframes[index].T_world_from_cam_online if T is None else T
+
+    def frame(self, index: int) -> RgbdFrame:
+        """Keyframe ``index``'s pictures, read again."""
+        kf = self._keyframes[index]
+        if not kf.has_images or self.images is None:
+            raise KeyError(f"keyframe {index}: its pictures were not kept")
+        return self.images.get(index)
+
+    def cost(self) -> dict:
+        """What the store holds: keyframes, memory (bytes), and pictures on disk (bytes)."""
+        memory = sum(kf.nbytes() for kf in self._keyframes)
+        disk = self.images.bytes_written if self.images is not None else 0
+        n = len(self._keyframes)
+        return {
+            "keyframes": n,
+            "memory_bytes": int(memory),
+            "disk_bytes": int(disk),
+            "memory_bytes_per_keyframe": memory / n if n else None,
+            "disk_bytes_per_keyframe": disk / n if n else None,
+        }
+
+    def close(self) -> None:
+        """Release the pictures' writer (and a temporary folder of them)."""
+        if self.images is not None:
+            self.images.close()

@@ -1,0 +1,106 @@
+"""The keyframe store: records that outlive the smoother, poses read from the graph, covisibility
+from the front end's measurements, and pictures that go to disk and come back exactly."""
+
+import numpy as np
+import pytest
+
+from iloco.estimates import KeyframeSnapshot
+from iloco.keyframes import KeyframeImages, KeyframeStore
+from iloco.types import Intrinsics, RgbdFrame
+
+K = Intrinsics(500.0, 500.0, 319.5, 179.5, 640, 360)
+
+
+def frame(t: float, seed: int) -> RgbdFrame:
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.5, 4.0, (180, 320)).astype(np.float32)
+    depth[0, :10] = np.nan
+    return RgbdFrame(
+        t,
+        K,
+        rng.integers(0, 255, (360, 640, 3), dtype=np.uint8),
+        depth,
+        rng.integers(0, 3, (180, 320), dtype=np.uint8),
+    )
+
+
+def snapshot(f: RgbdFrame, n: int = 1000) -> KeyframeSnapshot:
+    rng = np.random.default_rng(int(f.t * 100))
+    return KeyframeSnapshot(
+        f.t,
+        np.eye(4),
+        f,
+        K,
+        rng.uniform(0, 640, (n, 2)).astype(np.float32),
+        rng.integers(0, 255, (n, 32), dtype=np.uint8),
+        rng.normal(size=(n, 3)),
+    )
+
+
+def test_pictures_go_to_disk_and_come_back_exactly(tmp_path):
+    images = KeyframeImages(tmp_path / "kf")
+    frames = [frame(0.1 * k, k) for k in range(3)]
+    for k, f in enumerate(frames):
+        images.put(k, f)
+    images.flush()
+    assert sorted(p.name for p in (tmp_path / "kf").iterdir()) == [
+        "keyframe-000000.npz",
+        "keyframe-000001.npz",
+        "keyframe-000002.npz",
+    ]
+    for k, f in enumerate(frames):
+        back = images.get(k)
+        assert back.t == f.t and back.intrinsics == f.intrinsics
+        np.testing.assert_array_equal(back.colour, f.colour)
+        np.testing.assert_array_equal(back.depth, f.depth)  # NaN where there is none
+        np.testing.assert_array_equal(back.confidence, f.confidence)
+    images.close()
+    assert (tmp_path / "kf").exists()  # a folder it was given is the caller's
+
+
+def test_a_temporary_folder_goes_when_the_store_closes():
+    images = KeyframeImages()
+    images.put(0, frame(0.0, 0))
+    assert images.get(0).t == 0.0  # before or after its write: never missed
+    folder = images.folder
+    images.close()
+    assert not folder.exists()
+
+
+def test_records_covisibility_and_optimised_poses():
+    graph = {0: np.eye(4)}
+    store = KeyframeStore(pose_of=graph.get, images=None)
+    f0, f1, f2 = frame(0.0, 0), frame(0.5, 1), frame(1.0, 2)
+    T1 = np.eye(4)
+    T1[:3, 3] = (0.3, 0.0, 0.0)
+    store.add(0, 0.0, f0, np.eye(4), snapshot(f0))
+    store.add(1, 0.5, f1, T1, snapshot(f1), measured_from=[f0.t])
+    store.add(2, 1.0, f2, T1, None, measured_from=[f1.t, f0.t, 99.0])  # 99: not a keyframe
+    assert store[0].covisible == {1, 2} and store[1].covisible == {0, 2}
+    assert store[2].covisible == {0, 1}
+    assert store[1].has_features and not store[2].has_features
+    assert store.by_stamp(0.5).index == 1 and store.by_stamp(0.7) is None
+    np.testing.assert_array_equal(store.pose(1), T1)  # not in the graph yet: as made
+    moved = T1.copy()
+    moved[:3, 3] = (0.31, 0.01, 0.0)
+    graph[1] = moved  # the graph optimised it
+    np.testing.assert_array_equal(store.pose(1), moved)
+    with pytest.raises(KeyError):
+        store.frame(1)  # no image store: pictures not kept
+    with pytest.raises(ValueError):
+        store.add(5, 2.0, f2, T1)  # indices follow the graph's keys, consecutive
+
+
+def test_cost_per_keyframe_is_the_features_in_memory_and_the_pictures_on_disk(tmp_path):
+    store = KeyframeStore(images=KeyframeImages(tmp_path))
+    for k in range(4):
+        f = frame(0.5 * k, k)
+        store.add(k, f.t, f, np.eye(4), snapshot(f))
+    store.images.flush()
+    cost = store.cost()
+    # 1000 x (2 float32 + 32 bytes + 3 float64) + a 4x4 pose: 64 kB of memory a keyframe.
+    assert cost["memory_bytes_per_keyframe"] == 1000 * (8 + 32 + 24) + 128
+    # Random pictures do not compress: about 0.9 MB each, as raw. Real ones do better.
+    assert 0.5e6 < cost["disk_bytes_per_keyframe"] < 1.1e6
+    np.testing.assert_array_equal(store.frame(2).colour, frame(1.0, 2).colour)
+    store.close()
