@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.geometry import invert_pose, project_to_so3, rotation_angle, se3_exp, se3_log
-from iloco.odometry.base import PoseEstimate, TrackingState
+from iloco.odometry.base import KeyframeSnapshot, PoseEstimate, TrackingState
 from iloco.odometry.lie_kernels import (
     compose_kernel,
     se3_exp_kernel,
@@ -587,6 +587,7 @@ class DepthIcpOdometry:
                 PoseEstimate(
                     event.t, self._T0.copy(), TrackingState.INITIALISING, keyframe=True,
                     info={"time_ms": 1e3 * (time.perf_counter() - start)},
+                    snapshot=_snapshot(event, self._T0),
                 )
             )  # fmt: skip
         kf_t, kf_pyr, T_w_kf = self._kf
@@ -640,6 +641,7 @@ class DepthIcpOdometry:
             PoseEstimate(
                 event.t, T_w_cur, state, ref_t=kf_t, T_ref_from_cam=T_kf_cur, covariance=cov,
                 inliers=res.inliers, keyframe=new_kf, info=info,
+                snapshot=_snapshot(event, T_w_cur) if new_kf else None,
             )
         )  # fmt: skip
 
@@ -658,3 +660,9 @@ class DepthIcpOdometry:
             "counts": dict(self.counts),
         }
         return Trajectory(np.array(self._times), poses, meta)
+
+
+def _snapshot(frame: RgbdFrame, T_world: FloatArray) -> KeyframeSnapshot:
+    """A new keyframe as the ICP front end hands it out: stamp, pose (a copy) and frame; no
+    features (depth ICP has none), so no working-picture intrinsics either."""
+    return KeyframeSnapshot(frame.t, np.array(T_world, dtype=float, copy=True), frame)

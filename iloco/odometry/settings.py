@@ -33,13 +33,11 @@ class OrbConfig:
     grid: tuple[int, int] = (8, 6)
     scale_factor: float = 1.2
     n_levels: int = 6
-    #: FAST threshold, tuned once so that one pass finds corners even in quiet cells (the
-    #: simulator's soft textures and real walls); the per-cell cap trims the busy ones.
-    #: A second, masked pass at a lower threshold cost a whole second detection.
+    #: FAST threshold, low enough that one pass finds corners even in quiet cells; the
+    #: per-cell cap trims the busy ones.
     fast_threshold: int = 7
     #: A safety bound on the corners ORB returns before the grid trims them, far above what
-    #: a 640-wide picture has at ``fast_threshold`` (~2k simulated, ~8k real), so that
-    #: ORB's global cut never lets busy cells crowd quiet ones out.
+    #: a picture has, so that ORB's global cut never lets busy cells crowd quiet ones out.
     max_candidates: int = 30000
     edge_threshold: int = 19
     #: Local contrast equalisation (CLAHE clip limit; None: off) before detection, so that
@@ -119,7 +117,7 @@ class IcpConfig:
 
 
 #: ICP for consecutive frames of a dense stream (30-60 Hz): 2x2-binned depth, every binned
-#: pixel, lighter smoothing (see docs/tuning.md).
+#: pixel, lighter smoothing; the full-resolution default suits wide baselines.
 ODOMETRY_ICP = IcpConfig(decimate=1, stride=1, smooth_radius=1, normal_radius=1)
 
 
@@ -177,8 +175,7 @@ class ImuOdometryConfig:
     #: For gravity-removed input, whose rate the device has already corrected: the sigma
     #: (rad/s) of what is left of its bias, the prior that a still start's mean is weighed
     #: against (:func:`combine_bias_priors`); None takes the mean as the bias, as for raw
-    #: input. Of a corrected rate the mean measures mostly white noise: on the simulator's
-    #: (exact correction) room loop, 60 s, the mean as the bias put the yaw 1.4 deg off.
+    #: input. Of a corrected rate the mean measures mostly white noise.
     corrected_gyro_bias_sigma: float | None = None
 
     def __post_init__(self) -> None:
@@ -224,45 +221,30 @@ class RgbdVoConfig:
     #: Motion faster than this between consecutive estimates is implausible (None: no check).
     max_speed: float | None = 4.0
     max_angular_rate: float | None = 8.0
-    #: A visual pose from fewer inliers than this is checked against depth ICP, and replaced
-    #: by ICP's when the two differ by more than ``weak_chi2`` (chi-square, 6 dof, in their
-    #: combined covariance). A threshold on the distance from the prediction instead
-    #: (an earlier rule) also overruled good vision on the textured room loop.
-    #: Measured side by side (60 s VO, ATE room-loop app stamps / textureless): 150 inliers
-    #: 4.31 / 78.6 cm, 100 4.29 / 70.8, 70 4.29 / 67.0, 40 4.29 / 56.2 (3D Scanner App:
-    #: 3.43 cm at 70-150, 3.05 at 40); fewer checks are also cheaper (each is a whole ICP).
+    #: A visual pose from fewer inliers than this is checked against depth ICP and replaced
+    #: by ICP's when the two differ by more than ``weak_chi2`` (chi-square, 6 dof): few
+    #: inliers on weak texture can be chance agreement among wrong matches.
     weak_inliers: int = 40
     weak_chi2: float = 22.5
     #: When ICP from the prediction disagrees with a weak visual pose, ICP is also run from
-    #: the visual pose: a wide step outside ICP's basin (Kinect: 0.4 m, 25 deg, the motion
-    #: model's prior pinning ICP near the prediction) overruled correct vision.
+    #: the visual pose: ICP converges only near its start, which a wide step may be far from.
     weak_check_from_vision: bool = True
-    #: A visual pose from fewer inliers than this is solved again together with depth ICP
-    #: (:mod:`iloco.odometry.joint`: reprojection and point-to-plane residuals in one robust
-    #: Gauss-Newton), so that the wall's depth fixes the directions a few clustered texture
-    #: patches leave loose (0: never). Measured (60 s VO, ATE textureless / room loop):
-    #: 0 (off) 56.2 / 4.6 cm; 150 13.4 / 2.5 cm; every visual frame 13.4 cm, at more cost.
+    #: A visual pose from fewer inliers than this is solved again jointly with depth ICP
+    #: (:mod:`iloco.odometry.joint`): a wall's depth fixes the directions a few clustered
+    #: texture patches leave loose (0: never).
     joint_inliers: int = 150
-    #: ICP's finest pyramid levels the joint solve uses (it starts from the visual pose,
-    #: already close: the coarsest levels' wide gates are not needed).
+    #: ICP's finest pyramid levels the joint solve uses (it starts close, from vision's pose).
     joint_levels: int = 3
-    #: Weight of the depth residuals in the joint solve, on top of ICP's own (which inflates
-    #: the variance of neighbouring pixels, not independent, ``covariance_inflation``).
-    #: 10 gave 13.0 cm on the textureless 60 s run (1: 13.4), within run-to-run noise.
+    #: Weight of the depth residuals in the joint solve, on top of ICP's own.
     joint_depth_weight: float = 1.0
-    #: New keyframe when the inliers fall below this fraction of those of the first frame
-    #: tracked against the keyframe (how much of what it could see is still in view) ...
-    #: Each new keyframe adds its own error: 0.5 and 60 (from 0.6 and 80) cut the room
-    #: loop's keyframes from 267 to 181 in 60 s and its ATE from 5.4 to 4.6 cm.
+    #: New keyframe when the inliers fall below this fraction of the first frame's against
+    #: the keyframe (how much of its view is still in sight): each keyframe adds its error ...
     keyframe_overlap: float = 0.5
     #: ... or fewer inliers than this, or the camera moved/turned/waited this far from it.
     keyframe_min_inliers: int = 60
-    #: ... but on weak texture (a keyframe first tracked with few inliers) fewer than
-    #: ``keyframe_min_inliers`` makes a new keyframe only once the inliers also fell below
-    #: this fraction of the first frame's (None: always): otherwise every weak frame became
-    #: a keyframe, each adding its error to the chain. Textureless 60 s VO ATE: None
-    #: 13.0 cm (392 keyframes), 0.8 11.4 (312), 0.6 12.2 (272); with
-    #: ``degenerate_velocity_mean_tau`` 4 s: None 11.0, 0.8 10.3, 0.9 9.3 (322).
+    #: ... but on weak texture, fewer than ``keyframe_min_inliers`` only once the inliers also
+    #: fell below this fraction of the first frame's (None: always): else every weak frame
+    #: became a keyframe.
     keyframe_weak_overlap: float | None = 0.9
     keyframe_translation: float = 0.3
     keyframe_rotation_deg: float = 15.0
@@ -271,43 +253,19 @@ class RgbdVoConfig:
     reinit_after: float = 1.0
     #: The prediction's velocity decays with this time constant (s) while tracking is lost.
     lost_velocity_decay: float = 0.3
-    #: After a degenerate fallback alignment the prediction's velocity decays with this time
+    #: After a degenerate fallback alignment the prediction's velocity fades with this time
     #: constant (s; 0: not at all): the unseen directions were predicted, not measured ...
-    #: Textureless 60 s VO ATE (with the joint solve): 0.3 s 18.5 cm, 1.0 s 24.1, none 57.0,
-    #: 0.1 s 14.8, 0.03 s 15.3; 0.1 s in the free directions only 13.4 (0.3 s 15.7; toward
-    #: the mean velocity of the last 0.5 s instead of rest: 18.8).
     degenerate_velocity_decay: float = 0.1
-    #: ... only in the directions the alignment left free (its covariance says which),
-    #: not in those it measured (e.g. the walk toward the wall, the turn).
+    #: ... only in the directions the alignment left free (its covariance says which) ...
     degenerate_decay_free_only: bool = True
-    #: ... toward the mean velocity of the frames that measured it (non-degenerate ones;
-    #: exponential, this time constant in s; 0: toward rest). A walk's forward speed
-    #: holds through a plain wall, while its gait's sway (period ~0.5 s) averages out.
-    #: Textureless 60 s VO ATE (first 30 s / 60 s; with ``keyframe_weak_overlap`` 0.8):
-    #: rest 7.4 / 11.4 cm, 2 s 4.1 / 11.9, 4 s 4.2 / 10.3, 8 s 10.5 (0.9: 4 s 3.6 / 9.3;
-    #: room loop 1.24 -> 1.21 cm, fast turns 1.37 -> 1.38 cm; without it: rest
-    #: 8.2 / 13.0, 1 s 5.7 / 13.6, 2 s 5.0 / 11.7, 4 s 11.0). What is left is the turn
-    #: about the plain wall's normal (the roll of a camera facing it; the simulated walk
-    #: wobbles +-1.5 deg), predicted, not measured: 0.3-2 deg per plain-wall stretch, a
-    #: tilt in the world, which over 60 s outweighs the position error.
+    #: ... toward the mean velocity of measured frames (time constant in s; 0: toward rest):
+    #: a walk's forward speed holds through a plain wall, its sway averages out.
     degenerate_velocity_mean_tau: float = 4.0
-    #: The velocity of a step from a degenerate pose, in the directions that alignment left
-    #: free, is the mean velocity above (the fade's target), not the step: the step is
-    #: mostly the correction of what was predicted (one frame taking back 1 deg of roll
-    #: is 30 deg/s, which the next degenerate frames carried on), and between two
-    #: degenerate frames it is the prediction itself. So on a plain wall the free
-    #: directions move with the mean velocity from the second degenerate frame on.
-    #: Simulated (true stamps; VO ATE / drift per metre), off -> on: textureless 60 s
-    #: 14.8 -> 8.9 cm, 2.59 -> 2.49 %; textureless seed 1, 30 s: 7.1 -> 6.5 cm,
-    #: 1.77 -> 2.00 %; room loop 60 s 1.50 cm, 0.53 % and fast turns 60 s 1.38 cm (no
-    #: degenerate frames: unchanged); 3D Scanner App 2.19 -> 2.18 cm. Applied only when
-    #: the new pose is not degenerate itself: 11.2 cm on the textureless 60 s.
+    #: The step out of a degenerate pose is not velocity in the directions it left free (the
+    #: mean velocity is, there): that step is mostly the correction of the prediction.
     correction_not_velocity: bool = True
-    #: ... and the first degenerate pose after measured ones is moved, in its free
-    #: directions, to where the mean velocity puts it (ICP kept the prediction there,
-    #: which carried the last frame's velocity, noisy, on). With the rule above, off -> on:
-    #: textureless 60 s 8.9 -> 8.1 cm, 2.49 -> 2.41 %; seed 1, 30 s 6.5 -> 5.7 cm,
-    #: 2.00 -> 1.97 %.
+    #: The first degenerate pose after measured ones is moved, in its free directions, to
+    #: where the mean velocity puts it (not where the last, noisy, frame's velocity did).
     degenerate_mean_at_once: bool = True
     #: The fallback (depth ICP) holds to the constant-velocity prediction as a prior: the
     #: velocity may change by this much (m/s, rad/s) between frames. 0: no prior.
@@ -320,57 +278,37 @@ class RgbdVoConfig:
     fallback_keyframe_interval: float = 1.0
     #: Scale on the reported covariance (keyframe tracking is not independent per frame).
     covariance_scale: float = 1.0
-    #: A new keyframe (tracked against the previous one) is also tracked against this many
-    #: keyframes before that, and its pose fused from all the measurements (information-
-    #: weighted; one further than ``anchor_chi2`` from the first is left out): each keyframe
-    #: then no longer adds its one step's error to the chain alone. 0: off.
-    #: Measured side by side (60 s room loop, VO, ATE / drift per metre; CPU per keyframe on
-    #: a loaded 2-core machine whose frame median was 40 ms): 0 anchors 2.52 cm / 1.14 %,
-    #: 1: 1.24 cm / 0.76 % (28 ms), 2: 0.96 cm / 0.75 % (48 ms), 4: 0.75 cm / 0.60 %.
+    #: A new keyframe is also tracked against this many keyframes before the previous one and
+    #: its pose fused from all (one beyond ``anchor_chi2`` left out), so that keyframe errors
+    #: do not add up one step at a time. 0: off.
     keyframe_anchors: int = 1
     anchor_chi2: float = 22.5
     #: The anchors' tracks solved jointly with depth ICP as weak tracks are (``joint_inliers``).
     anchor_joint: bool = True
-    #: Relocalisation: when vision fails against the keyframe (too few matches or inliers,
-    #: no pose hypothesis), the frame is tracked against the previous tracked frame and then
-    #: the last ``relocalise_keyframes`` keyframes (newest first) before the fallback gets it
-    #: or the frame is lost; the first that tracks makes this frame a keyframe (the old one
-    #: no longer overlaps it). Wide baselines need it: a frame tracked but not made a
-    #: keyframe leaves the next one matched against a view it barely overlaps.
-    relocalise: bool = True
-    relocalise_keyframes: int = 2
+    #: Re-tracking: a frame vision cannot track against the keyframe is tried against the
+    #: previous frame, then the last ``retrack_keyframes`` keyframes; the first that tracks
+    #: makes it the keyframe. Wide baselines need it: the keyframe falls behind.
+    retrack: bool = True
+    retrack_keyframes: int = 2
     #: Guided matching window (px) when the caller gives a rotation hint (the gyro's rotation
     #: since the previous frame): the prediction is then wrong only by the translation.
-    #: Fast-turns 60 s VO ATE (bench/bench_vo_gyro.py): no hint 1.39 cm; hint with 20 px
-    #: 1.41 cm (inliers p10 80); hint with 30 px 1.09 cm (p10 75). No losses in any.
     hint_gate_px: float = 30.0
-    #: A relocalised track replaces the keyframe: it needs this many inliers (weak ones
+    #: A re-tracked frame replaces the keyframe: it needs this many inliers (weak ones
     #: would make every frame on a plain wall a keyframe, each adding its error).
-    relocalise_min_inliers: int = 60
-    #: Dense retry: a frame that vision cannot track against its keyframe nor relocalise is
-    #: detected again with this many times ``orb.n_features``, and so is the keyframe (once
-    #: per keyframe, kept), and tracked once more before the fallback or a loss (<= 1: off).
-    #: A wide baseline leaves a small overlap, whose share of a capped detection can fall
-    #: below ``min_inliers`` (Kinect, 0.7 m steps: 14-18 inliers at 1000 features, 49-217
-    #: at 3000). Too many more features also hurt: unguided matching's ratio test then
-    #: drops true matches among similar descriptors (Kinect: tracking fails from 3500 on).
-    #: A frame the retry tracks becomes the keyframe (the old one does not track it at the
-    #: configured count, so neither would the next frames).
+    retrack_min_inliers: int = 60
+    #: Dense retry: a frame vision cannot track nor re-track is detected again with this many
+    #: times ``orb.n_features``, and so is its keyframe (once), and tracked once more (<= 1:
+    #: off): a small overlap's share of a capped detection can be too few. Its track makes
+    #: the frame the keyframe ...
     retry_features_factor: float = 3.0
-    #: ... only when the frame's detection reached this fraction of ``orb.n_features``
-    #: (the grid's caps were full: there are more corners to find; a plain wall's picture
-    #: has no more to give) ...
+    #: ... only when the frame's detection reached this fraction of ``orb.n_features`` (there
+    #: are more corners to find; a plain wall has no more to give) ...
     retry_min_fill: float = 0.9
-    #: ... and at most this many failed retries per keyframe (a stretch of frames on weak
-    #: texture the fallback tracks against one keyframe pays for one dense detection, not
-    #: one per frame).
+    #: ... at most this many failed retries per keyframe (one dense detection per stretch of
+    #: weak frames, not one per frame) ...
     retry_max_failures: int = 1
-    #: ... and a retry's pose counts only when it puts at most this fraction of the
-    #: keyframe's map points in the picture: the view has moved on, which is what more
-    #: features make up for. With the view still in the picture, vision failed on weak
-    #: texture, where more features are fainter corners and their poses worse than depth
-    #: ICP's (simulated textureless walk: overlap 0.8-1.0 and up to 11 cm / 4.8 deg off in
-    #: one step, which made the ATE worse; Kinect wide steps: 0.37-0.42).
+    #: ... and its pose counts only when at most this fraction of the keyframe's map points
+    #: is still in the picture: with more, vision failed on weak texture, not a small overlap.
     retry_max_overlap: float = 0.7
     #: The dense retry also when depth ICP overrules a weak visual pose (``weak_inliers``);
     #: its pose then stands only when it is not weak itself.

@@ -376,7 +376,7 @@ def test_kinect_steps_after_the_turn_with_fewer_features(shared_data):
     Here vision's step 0 is weak (37 inliers) and depth ICP from the prediction, held near
     it by the motion model, disagreed and replaced it with a pose that had not moved: every
     later frame was then matched against frame 0 across 0.7-1.1 m and lost. ICP started
-    from vision's pose as well, and relocalisation against the previous frame, keep them."""
+    from vision's pose as well, and re-tracking against the previous frame, keep them."""
     errors = _kinect_step_errors(shared_data, n_features=2000, retry_features_factor=1.0)
     for i in (1, 2, 3):
         assert errors[i][0] <= 0.06, (i, errors)

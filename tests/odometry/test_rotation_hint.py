@@ -7,7 +7,8 @@ import pytest
 
 from iloco.geometry import rotation_angle, se3_exp, so3_exp
 from iloco.odometry import TrackingState
-from iloco.odometry.rgbd import RgbdOdometry, _predict, gyro_rotation
+from iloco.odometry.motion_model import predict
+from iloco.odometry.rgbd import RgbdOdometry, gyro_rotation
 from iloco.types import Intrinsics, RgbdFrame
 
 K = Intrinsics(500.0, 500.0, 319.5, 179.5, 640, 360)
@@ -21,8 +22,8 @@ def test_prediction_takes_the_hint_for_rotation_and_constant_velocity_for_transl
     xi = np.array([0.5, 0.1, -0.3, 0.4, -0.2, 0.1])
     R_hint = so3_exp([0.0, 0.2, 0.05])
     dt = 1 / 30
-    plain = _predict(T_prev, xi, dt)
-    hinted = _predict(T_prev, xi, dt, R_hint)
+    plain = predict(T_prev, xi, dt)
+    hinted = predict(T_prev, xi, dt, R_hint)
     step = np.linalg.inv(T_prev) @ hinted
     assert np.allclose(step[:3, :3], R_hint, atol=1e-12)
     assert np.allclose(step[:3, 3], se3_exp(xi * dt)[:3, 3], atol=1e-12)

@@ -42,73 +42,72 @@ def test_textureless_vo_tracks_through_the_plain_wall(textureless):
 
 
 def test_free_directions_are_those_the_alignment_left_uncertain():
-    from iloco.odometry.rgbd import _free_directions
+    from iloco.odometry.motion_model import free_directions
 
     # A wall facing the camera: translation along it (x, y) and roll (about z) are free.
     cov = np.diag([1e-6, 1e-6, 0.5**2, 1e-6, 1.0, 1.0])
-    P = _free_directions(cov)
+    P = free_directions(cov)
     np.testing.assert_allclose(P, np.diag([0, 0, 1.0, 0, 1.0, 1.0]), atol=1e-9)
-    assert _free_directions(np.eye(6) * 1e-6).sum() == 0
-    assert _free_directions(None) is None
+    assert free_directions(np.eye(6) * 1e-6).sum() == 0
+    assert free_directions(None) is None
 
 
 def test_fading_moves_only_the_free_directions_toward_the_target():
-    from iloco.odometry.rgbd import _fade_toward, _free_directions
+    from iloco.odometry.motion_model import fade_toward, free_directions
 
     # A wall facing the camera leaves x, y translation and roll free; the walk toward it
     # (z) and the other turns were measured and must not fade.
-    P = _free_directions(np.diag([1e-6, 1e-6, 0.5**2, 1.0, 1.0, 1e-6]))
+    P = free_directions(np.diag([1e-6, 1e-6, 0.5**2, 1.0, 1.0, 1e-6]))
     velocity = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
     target = np.array([9.0, 9.0, 0.1, 0.2, 0.1, 9.0])  # a mean walk along the wall
-    out = _fade_toward(velocity, target, P, 0.5)
+    out = fade_toward(velocity, target, P, 0.5)
     np.testing.assert_allclose(out, [0.1, 0.2, 0.2, 0.3, 0.3, 0.6], atol=1e-12)
     # Faded all the way, the free directions are the target's; toward rest, they stop.
     free = [2, 3, 4]
-    np.testing.assert_allclose(_fade_toward(velocity, target, P, 1.0)[free], target[free])
-    np.testing.assert_allclose(_fade_toward(velocity, np.zeros(6), P, 1.0)[free], 0, atol=1e-12)
+    np.testing.assert_allclose(fade_toward(velocity, target, P, 1.0)[free], target[free])
+    np.testing.assert_allclose(fade_toward(velocity, np.zeros(6), P, 1.0)[free], 0, atol=1e-12)
 
 
 def test_a_correction_after_a_predicted_pose_is_not_velocity():
     from iloco.geometry import se3_exp
-    from iloco.odometry.rgbd import _free_directions, _step_velocity
+    from iloco.odometry.motion_model import free_directions, step_velocity
 
     # The last pose faced a plain wall: roll (about z) and the slide along it (x, y) were
     # predicted. The next frame measures all six: its step walks 3 cm forward (z) at
     # 0.9 m/s and takes back 1 deg of roll and 1 cm of x the prediction got wrong.
     dt = 1.0 / 30.0
-    P = _free_directions(np.diag([1e-6, 1e-6, 0.5**2, 1.0, 1.0, 1e-6]))
+    P = free_directions(np.diag([1e-6, 1e-6, 0.5**2, 1.0, 1.0, 1e-6]))
     mean = np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.9])  # the walk: a slow turn, forward
     step = np.array([0.0, 0.05 * dt, np.radians(1.0), 0.01, 0.0, 0.9 * dt])
     T_last = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, 0.5]))
     T_new = T_last @ se3_exp(step)
-    xi = _step_velocity(T_last, T_new, dt, P, mean)
+    xi = step_velocity(T_last, T_new, dt, P, mean)
     # Measured directions keep the step's velocity; the free ones take the mean's, not the
     # 30 deg/s and 0.3 m/s the correction would give.
     np.testing.assert_allclose(xi[[0, 1, 5]], [0.0, 0.05, 0.9], atol=1e-3)
     np.testing.assert_allclose(xi[[2, 3, 4]], mean[[2, 3, 4]], atol=1e-9)
     # Without a predicted pose before it, the step is the velocity.
-    raw = _step_velocity(T_last, T_new, dt, None, mean)
+    raw = step_velocity(T_last, T_new, dt, None, mean)
     assert abs(np.degrees(raw[2]) - 30.0) < 0.5 and abs(raw[3] - 0.3) < 0.01
 
 
 def test_first_degenerate_pose_takes_the_mean_velocity_in_its_free_directions():
     from iloco.geometry import se3_exp, se3_log
-    from iloco.odometry.rgbd import _Keyframe, _Track
+    from iloco.odometry.motion_model import MotionModel
+    from iloco.odometry.rgbd import RgbdVoConfig
 
     # The last measured frame turned about the optical axis at 0.5 rad/s (a noisy
     # estimate: the walk's mean roll rate is 0); ICP on a plain wall now kept that
     # prediction in roll and measured the rest (a step 3 cm forward, slightly off).
     dt = 1.0 / 30.0
-    vo = RgbdOdometry(fallback=None)
-    vo._last_T = se3_exp(np.array([0.0, 0.3, 0.0, 1.0, 0.0, 2.0]))
-    vo._velocity = np.array([0.0, 0.0, 0.5, 0.0, 0.0, 0.9])
-    vo._mean_velocity = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.9])
-    kf = _Keyframe(0.0, np.eye(4), None, None, None, np.zeros((0, 3)), None)
+    motion = MotionModel(RgbdVoConfig())
+    motion.last_T = se3_exp(np.array([0.0, 0.3, 0.0, 1.0, 0.0, 2.0]))
+    motion.velocity = np.array([0.0, 0.0, 0.5, 0.0, 0.0, 0.9])
+    motion.mean_velocity = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.9])
     measured = np.array([0.0, 0.0, 0.5 * dt, 0.0, 0.0, 0.031])  # roll predicted, z measured
-    T_icp = vo._last_T @ se3_exp(measured)
+    T_icp = motion.last_T @ se3_exp(measured)
     cov = np.diag([1e-6, 1e-6, 0.5**2, 1e-6, 1e-6, 1e-6])
-    track = _Track(T_icp, cov, 1000, "fallback", {"degenerate": True})
-    T = vo._free_at_mean_velocity(track, kf, dt)
-    step = se3_log(np.linalg.inv(vo._last_T) @ T)
+    T = motion.free_at_mean_velocity(T_icp, cov, np.eye(4), dt)  # keyframe at the origin
+    step = se3_log(np.linalg.inv(motion.last_T) @ T)
     # Roll moved to the mean (none); what ICP measured stays.
     np.testing.assert_allclose(step, [0.0, 0.0, 0.0, 0.0, 0.0, 0.031], atol=1e-6)

@@ -1,4 +1,4 @@
-"""Relocalisation: a frame vision cannot track against its keyframe is tracked against the
+"""Re-tracking: a frame vision cannot track against its keyframe is tracked against the
 previous frame (or a recent keyframe) before it is declared lost, and becomes a keyframe."""
 
 from dataclasses import replace
@@ -12,8 +12,8 @@ from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig
 from iloco.types import RgbdFrame
 
 
-@pytest.mark.parametrize("relocalise", [False, True])
-def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(relocalise):
+@pytest.mark.parametrize("retrack", [False, True])
+def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(retrack):
     """Steps of 1.2 m along the wall (300 px): frame 1 overlaps the keyframe by half and is
     tracked (motion-triggered keyframes are off, so it stays a plain frame); frame 2 shares
     only 40 px with the keyframe (no pose hypothesis) but half its view with frame 1."""
@@ -22,7 +22,7 @@ def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(reloc
         max_speed=None,
         max_angular_rate=None,
         keyframe_translation=100.0,
-        relocalise=relocalise,
+        retrack=retrack,
     )
     vo = RgbdOdometry(config, fallback=None)
     estimates = []
@@ -31,11 +31,11 @@ def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(reloc
         estimates.append(vo.process(RgbdFrame(i / 30, K, rgb, depth)))
     assert estimates[1].state is TrackingState.OK and not estimates[1].keyframe
     last = estimates[2]
-    if not relocalise:
+    if not retrack:
         assert last.state is TrackingState.LOST
         return
     assert last.state is TrackingState.OK
-    assert last.info["relocalised"] == "previous frame"
+    assert last.info["retracked"] == "previous frame"
     assert last.ref_t == estimates[1].t  # the measured motion is from frame 1
     assert last.keyframe  # later frames match this newest view
     assert abs(last.T_world_from_cam[0, 3] - 2.4) < 0.02
