@@ -97,33 +97,16 @@ class SmootherConfig(_Model):
     #: (s) after the last one: 10 Hz whatever the camera's rate (30 Hz simulator, 60 Hz Stray).
     keyframe_interval_s: float = Field(0.1, gt=0)
     #: Floors on the front end's relative-pose sigmas (rad, m), added to its covariance: depth
-    #: ICP's covariances come from one frame's residuals and do not know the keyframe map's
-    #: own error (Stray 16 s: fused ATE 4.82 cm with them, 5.59 without).
+    #: ICP's covariances come from one frame's residuals and do not know the map's own error.
     min_sigma_rotation: float = 0.002
     min_sigma_translation: float = 0.003
-    #: The RGB-D VO front end's own (``front_end`` "vo"): the longest smoother-keyframe spacing
-    #: (s): 1 s, so that the smoother's keyframes are (nearly) the VO's own. The frames between
-    #: two VO keyframes are each measured against the same keyframe (errors 0.1 s apart
-    #: correlate 0.2-0.3, and the keyframe's own error is in all of them); as independent
-    #: factors they made room-loop 60 s (app stamps) worse: fused translation error at 20-60 s
-    #: 0.83-2.56 cm at 0.1 s against 0.70-2.72 at 1 s (ATE 0.89 and 0.91), and worse than the VO
-    #: alone at 10 s (0.62 against 0.34; 0.31 at 1 s). With the VO's measurements replaced
-    #: by truth plus independent noise of its stated covariance, 0.1 s is the better (ATE
-    #: 0.63 against 0.81): the loss is the VO's error structure, not the IMU. A still start
-    #: holds at 1 s only because a new keyframe starts from its measured pose (see
-    #: :meth:`iloco.backend.smoother.VisualInertialSmoother.add_keyframe`): EuRoC 2.7 mm.
-    #: The cost: fast-turns 60 s fused ATE 0.72 cm against 0.55 at 0.1 s.
+    #: The RGB-D VO front end's own longest smoother-keyframe spacing (s): the frames between
+    #: two VO keyframes are measured against the same keyframe, and are not independent.
     vo_keyframe_interval_s: float = Field(1.0, gt=0)
-    #: ... and floors that leave its covariance as it is: that covariance is consistent with
-    #: the VO's errors (room-loop keyframes: NEES 3.1 of 3 in rotation, 2.4 of 3 in
-    #: translation, 8.0 of 6 together) and knows how rotation and lateral translation trade
-    #: (correlation 0.96 claimed and measured). The ICP floors made it 6x too cautious and cut
-    #: that correlation to ~0.4, so the gyro's exact rotations could no longer correct the
-    #: lateral translation (3.0 -> 0.5 mm per keyframe given the rotation).
-    #: A VO keyframe's measurements against the keyframes before its reference (the VO's
-    #: ``keyframe_anchors``, which its own world pose is fused from) as factors of their own,
-    #: so that the smoother's keyframes are not a bare chain where the VO's are not.
+    #: A VO keyframe's measurements against the keyframes before its reference (its anchors)
+    #: as factors of their own, so that the smoother's keyframes are not a bare chain.
     vo_anchors: bool = True
+    #: The VO's floors: tiny, leaving its covariance as it is (consistent with its errors).
     vo_min_sigma_rotation: float = 1e-4
     vo_min_sigma_translation: float = 1e-4
     #: Scale on the front end's covariance.
@@ -133,10 +116,6 @@ class SmootherConfig(_Model):
 class PoseGraphConfig(_Model):
     #: Odometry from the smoother enters the graph this long (s) after the keyframe: smoothed
     #: by what came after, and still inside the smoother's window (``smoother.lag_s``, 3 s).
-    #: Seconds, not keyframes: the VO front end's smoother keyframes are ~0.4 s apart, the
-    #: ICP's 0.1 s, and 25 keyframes behind the VO would be 10 s, long marginalised (the graph
-    #: then took the online poses). Measured final ATE at 10 Hz keyframes, room-loop 60 s /
-    #: Stray 16 s: 1.97 / 5.07 cm at 0.5 s, 1.82 / 4.56 at 2.5 s.
     delay_s: float = Field(2.5, ge=0)
     optimise_every: int = Field(10, ge=1)
 
@@ -161,11 +140,8 @@ class SlamConfig(_Model):
     #: "auto": RGB-D VO when frames have colour, depth ICP when they do not.
     front_end: Literal["auto", "vo", "icp"] = "auto"
     #: The front end gets the gyro's rotation since the previous frame as a hint (those that
-    #: take one: :meth:`iloco.odometry.rgbd.RgbdOdometry.process`). Off: it helps the ATE
-    #: (60 s simulator, fused: room-loop with app stamps 0.89 -> 0.82 cm, fast-turns 0.76 ->
-    #: 0.67; VO alone 1.57 -> 1.56, 1.38 -> 1.08) but not room-loop's Figure-6 drift: at 10,
-    #: 20, 60 s 0.31, 0.70, 2.32 cm -> 0.74, 1.37, 2.83, above the VO alone's 0.34, 0.96, 2.38
-    #: (measured before the outlier gate of ``add_keyframe``'s first guess).
+    #: take one: :meth:`iloco.odometry.rgbd.RgbdOdometry.process`). Off: it helps the ATE but
+    #: not the room loop's Figure-6 drift (docs/tuning.md).
     gyro_hint: bool = False
     time_offset: TimeOffsetConfig = TimeOffsetConfig()
     init: InitConfig = InitConfig()
