@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from iloco.estimator import FrontEndView
 from iloco.odometry.base import PoseEstimate
 from iloco.sinks import Finished, Update
 from iloco.types import ImuSample, RgbdFrame, Trajectory
@@ -147,7 +148,7 @@ def measure(name: str, make, events, reference, client=None) -> dict:
     updates = []
     for e in events:
         est = odometry.process(e)
-        updates.append(Update(e, est, odometry, latency_s=0.01 if est else None))
+        updates.append(Update(e, est, FrontEndView(odometry), latency_s=0.01 if est else None))
     wall = {"frame": [], "imu": []}
     cpu = {"frame": [], "imu": []}
     p0 = time.process_time()
@@ -221,7 +222,7 @@ def with_slam(source: str, seconds: float, tmp: Path) -> dict:
             if isinstance(e, RgbdFrame):
                 slam_ms.append(1e3 * (t1 - t))
                 slam_cpu.append(1e3 * (c1 - c))
-            update = Update(e, est, slam, latency_s=t1 - t)
+            update = Update(e, est, slam.view, latency_s=t1 - t)
             for sink in sinks:
                 sink.update(update)
             sink_ms.append(1e3 * (time.perf_counter() - t1))

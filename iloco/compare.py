@@ -20,15 +20,16 @@ tables' JSON also says, per time and column, the modes from the lowest error to 
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from iloco import run_files
 from iloco.eval.drift import DEFAULT_TIMES, DriftTable, drift_table, mean_sd
 from iloco.run import FRONT_ENDS, RunResult, run_source, up_axis
+from iloco.run_files import write_json
 from iloco.sources.base import Source
 
 DEFAULT_MODES: tuple[str, ...] = ("imu", "vo", "fused")
@@ -109,9 +110,9 @@ def compare_modes(
     }
     ate = {mode: {src.name: m["ate_rmse_m"]} for mode, m in summary["modes"].items()}
     summary["figure6_clauses"] = figure6_clauses(tables, ate)
-    (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    write_json(out / run_files.COMPARE, summary)
     _write_figure6(out, src.name, times, tables, summary["figure6_clauses"])
-    plot_comparison(runs, out / "trajectories.png", up=up)
+    plot_comparison(runs, out / run_files.TRAJECTORIES_PLOT, up=up)
     return CompareResult(out, modes, runs, tables, summary)
 
 
@@ -161,7 +162,7 @@ def compare_runs(
         "ate_rmse_m": ate,
         "figure6_clauses": clauses,
     }
-    (out / "compare.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    write_json(out / run_files.COMPARE, summary)
     _write_figure6(out, title, times, tables, clauses)
     return MultiCompareResult(out, first.modes, results, tables, summary)
 
@@ -268,8 +269,8 @@ def _write_figure6(
         "order": error_order(tables),
         "clauses": clauses or [],
     }
-    (out / "figure6.json").write_text(json.dumps(figure6, indent=2) + "\n")
-    (out / "figure6.md").write_text(figure6_markdown(title, tables, clauses))
+    write_json(out / run_files.FIGURE6_JSON, figure6)
+    (out / run_files.FIGURE6_MD).write_text(figure6_markdown(title, tables, clauses))
 
 
 def _mode_summary(result: RunResult) -> dict:

@@ -120,6 +120,17 @@ class PoseGraphConfig(_Model):
     optimise_every: int = Field(10, ge=1)
 
 
+class KeyframeStoreConfig(_Model):
+    """What the keyframe store (:mod:`iloco.keyframes`) keeps of each keyframe's pictures."""
+
+    #: Keep the pictures (on disk, for loop closure, relocalisation and the dense map).
+    keep_pictures: bool = True
+    #: Where: None for a temporary folder, removed when the run ends.
+    pictures_folder: str | None = None
+    #: PNG compression of the colour (0-9), on the writer thread.
+    png_level: int = Field(1, ge=0, le=9)
+
+
 class SourceConfig(_Model):
     """What the run read: the source as given (a path, ``KIND:PATH`` or ``sim:SCENARIO``) and
     its own options, complete where the source knows them all (a ``sim:`` source's
@@ -147,6 +158,7 @@ class SlamConfig(_Model):
     init: InitConfig = InitConfig()
     smoother: SmootherConfig = SmootherConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+    keyframes: KeyframeStoreConfig = KeyframeStoreConfig()
     #: The RGB-D visual odometry (``mode: vo``, and the fused mode's front end with colour).
     vo: RgbdVoConfig = Field(default_factory=RgbdVoConfig)
     #: Depth ICP odometry (``mode: icp``, and the fused mode's front end without colour).

@@ -10,10 +10,10 @@ camera), the keyframes it was measured against (covisibility), and its pictures.
 **Pose.** A keyframe's pose is read from the pose graph when asked (``pose_of``), so it is
 always the optimised one, however often the graph moves, at no cost per optimisation.
 
-**Cost.** Features stay in memory (about 60 kB for 1000 ORB features with their points); the
-pictures go to disk (:class:`KeyframeImages`: compressed, written on a worker thread, so the
-tracker never waits on the disk), about 0.5 MB per 640x360 colour + 320x180 depth keyframe,
-and come back when asked. :meth:`KeyframeStore.cost` says what the session holds.
+**Cost.** Features stay in memory (64 kB for 1000 ORB features with their points); the
+pictures go to disk (:class:`KeyframeImages`: colour as PNG, depth and confidence as they
+are, written on a worker thread, so the tracker never waits on the disk) and come back, the
+same to the bit, when asked. :meth:`KeyframeStore.cost` says what the session holds.
 """
 
 from __future__ import annotations
@@ -23,10 +23,12 @@ import queue
 import shutil
 import tempfile
 import threading
+import weakref
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -74,17 +76,15 @@ class Keyframe:
 class KeyframeImages:
     """Keyframes' pictures on disk, written by a worker thread, read back on demand.
 
-    ``folder``: where (a temporary folder, removed by :meth:`close`, when None). A picture
-    asked for before its write is done comes from the write queue, so a read never misses.
+    ``folder``: where (None: a temporary folder, made at the first picture and removed by
+    :meth:`close` or when the store goes). A picture asked for before its write is done comes
+    from the write queue, so a read never misses. ``png_level``: the colour's PNG compression
+    (0-9: 1 costs a few ms a picture on the writer thread and halves a photo's size).
     """
 
-    def __init__(self, folder: str | Path | None = None, compress: bool = True) -> None:
-        self._own = folder is None
-        self.folder = (
-            Path(tempfile.mkdtemp(prefix="iloco-keyframes-")) if folder is None else Path(folder)
-        )
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self.compress = compress
+    def __init__(self, folder: str | Path | None = None, png_level: int = 1) -> None:
+        self._folder = None if folder is None else Path(folder)
+        self.png_level = int(png_level)
         self._pending: dict[int, RgbdFrame] = {}
         self._lock = threading.Lock()
         self._queue: queue.Queue[int | None] = queue.Queue()
@@ -94,6 +94,15 @@ class KeyframeImages:
         self._thread.start()
         self.bytes_written = 0
         self.failures = 0
+
+    @property
+    def folder(self) -> Path:
+        """Where the pictures are (a temporary folder is made when first needed)."""
+        if self._folder is None:
+            self._folder = Path(tempfile.mkdtemp(prefix="iloco-keyframes-"))
+            self._cleanup = weakref.finalize(self, shutil.rmtree, self._folder, True)
+        self._folder.mkdir(parents=True, exist_ok=True)
+        return self._folder
 
     def path(self, index: int) -> Path:
         return self.folder / f"keyframe-{index:06d}.npz"
@@ -112,10 +121,13 @@ class KeyframeImages:
             return frame
         with np.load(self.path(index)) as data:
             k = data["intrinsics"]
+            colour = None
+            if "colour_png" in data:
+                colour = cv2.imdecode(data["colour_png"], cv2.IMREAD_UNCHANGED)[:, :, ::-1].copy()
             return RgbdFrame(
                 t=float(data["t"]),
                 intrinsics=Intrinsics(*[float(v) for v in k[:4]], int(k[4]), int(k[5])),
-                colour=data["colour"] if "colour" in data else None,
+                colour=colour,
                 depth=data["depth"] if "depth" in data else None,
                 confidence=data["confidence"] if "confidence" in data else None,
             )
@@ -128,8 +140,9 @@ class KeyframeImages:
         """Write what is queued, stop the writer, remove a temporary folder."""
         self._queue.put(None)
         self._thread.join()
-        if self._own:
-            shutil.rmtree(self.folder, ignore_errors=True)
+        cleanup = getattr(self, "_cleanup", None)
+        if cleanup is not None:
+            cleanup()
 
     def _write_loop(self) -> None:
         while True:
@@ -154,13 +167,19 @@ class KeyframeImages:
             "t": np.array(frame.t),
             "intrinsics": _intrinsics(frame.intrinsics),
         }
-        for name in ("colour", "depth", "confidence"):
-            value = getattr(frame, name, None)
+        if frame.colour is not None:
+            level = [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
+            ok, png = cv2.imencode(".png", np.ascontiguousarray(frame.colour[:, :, ::-1]), level)
+            if not ok:
+                raise OSError("PNG encoding of the colour failed")
+            arrays["colour_png"] = png.reshape(-1)
+        for name in ("depth", "confidence"):
+            value = getattr(frame, name)
             if value is not None:
                 arrays[name] = np.asarray(value)
         path = self.path(index)
         partial = path.with_suffix(".partial.npz")
-        (np.savez_compressed if self.compress else np.savez)(partial, **arrays)
+        np.savez(partial, **arrays)
         partial.replace(path)
         self.bytes_written += path.stat().st_size
 
@@ -201,16 +220,21 @@ class KeyframeStore:
         self,
         index: int,
         t: float,
-        frame: RgbdFrame,
+        stamp: float,
         T_world_from_cam: FloatArray,
+        frame: RgbdFrame | None = None,
         snapshot: KeyframeSnapshot | None = None,
         measured_from: Iterable[float] = (),
     ) -> Keyframe:
-        """Keep keyframe ``index`` (the next one); ``measured_from``: the stamps of the frames
-        its measurements started from (the front end's reference and anchors)."""
+        """Keep keyframe ``index`` (the next one), made from the frame stamped ``stamp``;
+        ``frame``: its pictures (the snapshot's when None; none kept without either);
+        ``measured_from``: the stamps of the frames its measurements started from (the front
+        end's reference and anchors)."""
         if index != len(self._keyframes):
             raise ValueError(f"keyframe {index} added after {len(self._keyframes) - 1}")
-        kf = Keyframe(index, float(t), float(frame.t), np.array(T_world_from_cam, dtype=float))
+        kf = Keyframe(index, float(t), float(stamp), np.array(T_world_from_cam, dtype=float))
+        if frame is None and snapshot is not None:
+            frame = snapshot.frame
         if snapshot is not None:
             kf.K = snapshot.K
             kf.keypoints = np.array(snapshot.keypoints, dtype=np.float32).reshape(-1, 2)
@@ -221,7 +245,7 @@ class KeyframeStore:
             if other is not None and other != index:
                 kf.covisible.add(other)
                 self._keyframes[other].covisible.add(index)
-        if self.images is not None:
+        if self.images is not None and frame is not None:
             self.images.put(index, frame)
             kf.has_images = True
         self._keyframes.append(kf)

@@ -27,25 +27,17 @@ from typing import Any
 
 import numpy as np
 
+from iloco import run_files
 from iloco.eval import Evaluation, evaluate
 from iloco.eval.drift import DEFAULT_TIMES, DriftRow, DriftTable, drift_table, error_over_time
 from iloco.run import up_axis
+from iloco.run_files import RunFiles
 from iloco.trajectory_io import read_tum
 from iloco.types import Trajectory
 
 REPORT_NAME = "report.html"
 #: The files of a run folder, and what each one is (for the page's file list).
-RUN_FILES: dict[str, str] = {
-    "run.json": "what ran, on what, how long it took",
-    "trajectory.tum": "final camera trajectory",
-    "trajectory_online.tum": "online (causal) camera trajectory",
-    "reference.tum": "reference (ground truth) camera trajectory",
-    "metrics.json": "accuracy as iloco eval computed it at the end of the run",
-    "timings.json": "per-stage and per-frame processing times",
-    "config.yaml": "the fused pipeline's settings",
-    "trajectory.kitti": "final trajectory, KITTI format",
-    "eval.png": "the run's own accuracy figure",
-}
+RUN_FILES = run_files.DESCRIPTIONS
 _COLOURS = {"imu": "tab:orange", "vo": "tab:blue", "icp": "tab:purple", "fused": "tab:red"}
 
 
@@ -81,7 +73,7 @@ class RunFolder:
 
 
 def is_run_folder(path: Path) -> bool:
-    return (path / "run.json").is_file() or (path / "trajectory.tum").is_file()
+    return RunFiles(path).is_run()
 
 
 def _read_json(path: Path, notes: list[str]) -> dict | None:
@@ -119,10 +111,11 @@ def load_run(path: str | Path, name: str | None = None) -> RunFolder:
             "(make one with `iloco run SOURCE --out DIR` or `iloco compare SOURCE --out DIR`)"
         )
     notes: list[str] = []
-    summary = _read_json(path / "run.json", notes)
-    if summary is None and not (path / "run.json").exists():
+    files = RunFiles(path)
+    summary = _read_json(files.summary, notes)
+    if summary is None and not files.summary.exists():
         notes.append("no run.json: what ran and on what is unknown")
-    config = path / "config.yaml"
+    config = files.config
     config_text = None
     if config.is_file():
         try:
@@ -134,11 +127,11 @@ def load_run(path: str | Path, name: str | None = None) -> RunFolder:
         path=path,
         name=name or path.name,
         summary=summary or {},
-        trajectory=_read_trajectory(path / "trajectory.tum", notes),
-        online=_read_trajectory(path / "trajectory_online.tum", notes),
-        reference=_read_trajectory(path / "reference.tum", notes),
-        metrics=_read_json(path / "metrics.json", notes),
-        timings=_read_json(path / "timings.json", notes),
+        trajectory=_read_trajectory(files.trajectory, notes),
+        online=_read_trajectory(files.online, notes),
+        reference=_read_trajectory(files.reference, notes),
+        metrics=_read_json(files.metrics, notes),
+        timings=_read_json(files.timings, notes),
         config_text=config_text,
         recordings=recordings,
         notes=notes,
@@ -167,8 +160,8 @@ def load_folder(path: str | Path) -> ReportInput:
     if is_run_folder(path):
         return ReportInput(path, "run", [load_run(path)])
     notes: list[str] = []
-    compare = _read_json(path / "compare.json", notes)
-    figure6 = _read_json(path / "figure6.json", notes)
+    compare = _read_json(path / run_files.COMPARE, notes)
+    figure6 = _read_json(path / run_files.FIGURE6_JSON, notes)
     names: list[str] = []
     if compare and isinstance(compare.get("modes"), dict):
         names = [m for m in compare["modes"] if is_run_folder(path / m)]

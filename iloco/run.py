@@ -13,7 +13,6 @@ it emitted causally), ``timings.json`` (per frame and per stage) and ``config.ya
 
 from __future__ import annotations
 
-import json
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -23,13 +22,16 @@ from pathlib import Path
 import numpy as np
 
 from iloco.config import MODES, SlamConfig, SourceConfig, for_source, write_config
+from iloco.estimates import PoseEstimate, TrackingState
+from iloco.estimator import Estimator, as_estimator
 from iloco.eval import Evaluation, evaluate
-from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.odometry.base import Odometry
 from iloco.pipeline import prefetched
+from iloco.run_files import RunFiles, write_json
 from iloco.sinks import Finished, Sink, SinkGroup, Update
 from iloco.sources.base import Source
 from iloco.trajectory_io import write_kitti, write_tum
-from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
+from iloco.types import Event, RgbdFrame, Trajectory
 
 #: What ``--mode`` takes: the fused SLAM, or one front end alone.
 FRONT_ENDS = MODES
@@ -95,12 +97,12 @@ class SlamLoop:
 
     def __init__(
         self,
-        odometry: Odometry,
+        estimator: Estimator | Odometry,
         mode: str,
         sinks: list[Sink] | None = None,
         config: SlamConfig | None = None,
     ) -> None:
-        self.odometry = odometry
+        self.estimator = as_estimator(estimator)
         self.mode = mode
         #: The tree the run ran with, written as config.yaml (:func:`configured`).
         self.config = config
@@ -128,9 +130,10 @@ class SlamLoop:
         t0 = time.perf_counter()
         if frame and arrival is not None:
             self.latency["frame_wait"].append(t0 - arrival)
-        estimate: PoseEstimate | None = self.odometry.process(event)
+        estimate: PoseEstimate | None = self.estimator.process(event)
         done = time.perf_counter()
-        if frame or self.mode == "imu" and isinstance(event, ImuSample):
+        step = self.estimator.is_step(event)
+        if step:
             self.per_event.append(done - t0)
         latency = None
         if estimate is not None:
@@ -140,7 +143,7 @@ class SlamLoop:
                 self.phase_start.setdefault(str(phase), estimate.t - self._t_first)
             # Tracking states count what was tracked: frames (IMU samples in the imu mode),
             # not the fused mode's IMU-rate predictions between them.
-            if frame or self.mode == "imu":
+            if step:
                 self.states[estimate.state.value] += 1
                 if estimate.state == TrackingState.LOST:
                     self.lost_times.append(estimate.t)
@@ -148,7 +151,7 @@ class SlamLoop:
                 latency = done - arrival
                 self.latency["frame" if frame else "imu"].append(latency)
         if self.sinks.sinks:
-            self.sinks.update(Update(event, estimate, self.odometry, latency))
+            self.sinks.update(Update(event, estimate, self.estimator.view, latency))
         return estimate
 
     def finish(
@@ -166,17 +169,17 @@ class SlamLoop:
         wall = time.perf_counter() - self.started
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        odometry, mode = self.odometry, self.mode
-        trajectory = odometry.trajectory()
+        files = RunFiles(out)
+        estimator, mode = self.estimator, self.mode
+        estimator.finish()
+        trajectory = estimator.trajectory()
         if len(trajectory) == 0:
             raise ValueError(f"the {mode} front end produced no pose from {source_name}")
-        write_tum(
-            out / "trajectory.tum", trajectory, header=f"iloco run --mode {mode}: camera poses"
-        )
-        write_kitti(out / "trajectory.kitti", trajectory)
+        write_tum(files.trajectory, trajectory, header=f"iloco run --mode {mode}: camera poses")
+        write_kitti(files.kitti, trajectory)
         if self.config is not None:
-            write_config(self.config, out / "config.yaml")
-        fused = _write_fused_outputs(odometry, out)
+            write_config(self.config, files.config)
+        estimator.write_outputs(out)
         duration = float(trajectory.timestamps[-1] - trajectory.timestamps[0])
         per_event = self.per_event
         summary = {
@@ -199,26 +202,26 @@ class SlamLoop:
         latency = {k: _percentiles_ms(v) for k, v in self.latency.items() if v}
         if latency:
             summary["latency_ms"] = latency
-        summary.update(fused)
+        summary.update(estimator.report())
         summary.update(extra or {})
         evaluation = None
         if reference is not None:
-            write_tum(out / "reference.tum", reference, header="reference camera poses")
+            write_tum(files.reference, reference, header="reference camera poses")
             try:
                 evaluation = evaluate(reference, trajectory, up=up_axis(metadata))
             except ValueError as err:
                 summary["evaluation_error"] = str(err)
             else:
-                metrics = json.dumps(evaluation.as_dict(), indent=2) + "\n"
-                (out / "metrics.json").write_text(metrics)
+                write_json(files.metrics, evaluation.as_dict())
                 from iloco.eval.plot import plot_evaluation
 
                 plot_evaluation(
-                    evaluation, out / "eval.png", up=up_axis(metadata), labels=("reference", mode)
+                    evaluation, files.eval_plot, up=up_axis(metadata), labels=("reference", mode)
                 )
-        (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-        online = odometry.online_trajectory() if hasattr(odometry, "online_trajectory") else None
+        write_json(files.summary, summary)
+        online = estimator.online_trajectory()
         self.sinks.finish(Finished(online, trajectory, reference, summary))
+        estimator.close()
         return RunResult(out, trajectory, evaluation, summary)
 
 
@@ -244,9 +247,9 @@ def run_source(
     config = configured(config, mode, source.metadata)
     if config.source.spec is None:
         config = config.model_copy(update={"source": SourceConfig(spec=source.name)})
-    odometry = front_end or make_front_end(mode, source.metadata, config)
-    loop = SlamLoop(odometry, mode, sinks, config)
-    for event in _events(source, odometry, prefetch):
+    estimator = as_estimator(front_end or make_front_end(mode, source.metadata, config))
+    loop = SlamLoop(estimator, mode, sinks, config)
+    for event in _events(source, estimator, prefetch):
         loop.step(event)
         if progress is not None:
             progress(event.t)
@@ -255,23 +258,8 @@ def run_source(
     return loop.finish(out_dir, source.name, source.metadata, reference)
 
 
-def _events(source: Source, odometry: Odometry, prefetch: bool) -> Iterator[Event]:
+def _events(source: Source, estimator: Estimator, prefetch: bool) -> Iterator[Event]:
     """The source's events, read and prepared ahead on a worker thread when asked for."""
     if not prefetch:
         return iter(source.events())
-    return prefetched(source.events(), getattr(odometry, "prepare", None), separate_reader=True)
-
-
-def _write_fused_outputs(odometry: Odometry, out: Path) -> dict:
-    """The fused mode's own files; what it reports goes into run.json."""
-    if not hasattr(odometry, "online_trajectory"):
-        return {}
-    online = odometry.online_trajectory()
-    if len(online):
-        write_tum(
-            out / "trajectory_online.tum",
-            online,
-            header="iloco run --mode fused: online (causal) camera poses",
-        )
-    (out / "timings.json").write_text(json.dumps(odometry.timings(), indent=1) + "\n")
-    return {"fused": odometry.summary(), "world_frame": odometry.world_frame}
+    return prefetched(source.events(), estimator.prepare, separate_reader=True)

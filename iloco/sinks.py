@@ -13,22 +13,24 @@ import logging
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
-from iloco.odometry.base import Odometry, PoseEstimate
+from iloco.estimates import PoseEstimate
 from iloco.types import Event, Trajectory
+from iloco.view import SlamView
 
 
 @dataclass(frozen=True, eq=False)
 class Update:
     """One step: the input ``event`` and the estimate it produced (None when it made none).
 
-    ``odometry`` is the running estimator, for sinks that want more than the pose now and then
-    (the optimised trajectory, keyframes, map points): ask it sparingly, it is the hot loop's.
-    ``latency_s``: arrival of the event to the estimate, where the driver knows it.
+    ``view`` is the running estimator's read model (:class:`iloco.view.SlamView`), for sinks
+    that want more than the pose now and then (the optimised keyframes, map points, counts):
+    ask it sparingly, it is the hot loop's. ``latency_s``: arrival of the event to the
+    estimate, where the driver knows it.
     """
 
     event: Event
     estimate: PoseEstimate | None
-    odometry: Odometry
+    view: SlamView
     latency_s: float | None = None
     info: dict = field(default_factory=dict)
 

@@ -62,7 +62,9 @@ def test_a_temporary_folder_goes_when_the_store_closes():
     images = KeyframeImages()
     images.put(0, frame(0.0, 0))
     assert images.get(0).t == 0.0  # before or after its write: never missed
+    images.flush()
     folder = images.folder
+    assert (folder / "keyframe-000000.npz").exists()
     images.close()
     assert not folder.exists()
 
@@ -73,9 +75,9 @@ def test_records_covisibility_and_optimised_poses():
     f0, f1, f2 = frame(0.0, 0), frame(0.5, 1), frame(1.0, 2)
     T1 = np.eye(4)
     T1[:3, 3] = (0.3, 0.0, 0.0)
-    store.add(0, 0.0, f0, np.eye(4), snapshot(f0))
-    store.add(1, 0.5, f1, T1, snapshot(f1), measured_from=[f0.t])
-    store.add(2, 1.0, f2, T1, None, measured_from=[f1.t, f0.t, 99.0])  # 99: not a keyframe
+    store.add(0, 0.0, f0.t, np.eye(4), f0, snapshot(f0))
+    store.add(1, 0.5, f1.t, T1, f1, snapshot(f1), measured_from=[f0.t])
+    store.add(2, 1.0, f2.t, T1, None, None, measured_from=[f1.t, f0.t, 99.0])  # 99: no keyframe
     assert store[0].covisible == {1, 2} and store[1].covisible == {0, 2}
     assert store[2].covisible == {0, 1}
     assert store[1].has_features and not store[2].has_features
@@ -88,19 +90,20 @@ def test_records_covisibility_and_optimised_poses():
     with pytest.raises(KeyError):
         store.frame(1)  # no image store: pictures not kept
     with pytest.raises(ValueError):
-        store.add(5, 2.0, f2, T1)  # indices follow the graph's keys, consecutive
+        store.add(5, 2.0, f2.t, T1)  # indices follow the graph's keys, consecutive
 
 
 def test_cost_per_keyframe_is_the_features_in_memory_and_the_pictures_on_disk(tmp_path):
     store = KeyframeStore(images=KeyframeImages(tmp_path))
     for k in range(4):
         f = frame(0.5 * k, k)
-        store.add(k, f.t, f, np.eye(4), snapshot(f))
+        store.add(k, f.t, f.t, np.eye(4), snapshot=snapshot(f))  # pictures: the snapshot's
     store.images.flush()
     cost = store.cost()
     # 1000 x (2 float32 + 32 bytes + 3 float64) + a 4x4 pose: 64 kB of memory a keyframe.
     assert cost["memory_bytes_per_keyframe"] == 1000 * (8 + 32 + 24) + 128
-    # Random pictures do not compress: about 0.9 MB each, as raw. Real ones do better.
-    assert 0.5e6 < cost["disk_bytes_per_keyframe"] < 1.1e6
+    # Random colour does not compress: about 1 MB each (0.69 MB colour, 0.29 MB depth and
+    # confidence); a real picture's PNG is about half its raw size.
+    assert 0.9e6 < cost["disk_bytes_per_keyframe"] < 1.1e6
     np.testing.assert_array_equal(store.frame(2).colour, frame(1.0, 2).colour)
     store.close()

@@ -125,8 +125,8 @@ def test_nothing_but_the_outputs_grows(room_loop_app):
     _, slam, _ = room_loop_app
     assert slam._frames == [] and slam._imu_log == []
     lag = slam.config.smoother.lag_s
-    assert len(slam._kf_by_stamp) <= (lag + 1.0) / 0.09 + 2
-    tracker = slam._offset_tracker
+    assert len(slam.fusion.kf_by_stamp) <= (lag + 1.0) / 0.09 + 2
+    tracker = slam.timing.tracker
     assert len(tracker._imu_t) <= 2 * tracker._keep_s * 100 + 2
     assert len(tracker._frames) + len(tracker._pending) < 30
 

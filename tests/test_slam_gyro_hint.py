@@ -93,7 +93,7 @@ def test_no_hint_when_switched_off_or_not_taken() -> None:
     for event in _events(0.5):
         slam.process(event)
     assert plain.calls == 14
-    assert len(slam._gyro) == 0  # nothing buffered for a front end that takes no hint
+    assert len(slam.hint.gyro) == 0  # nothing buffered for a front end that takes no hint
 
 
 def test_the_frame_clock_sees_each_stamp_once_with_hints() -> None:

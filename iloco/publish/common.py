@@ -16,9 +16,10 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.geometry import invert_pose, quat_from_rotation, transform_points
-from iloco.odometry.base import PoseEstimate
+from iloco.estimates import PoseEstimate
+from iloco.geometry import quat_from_rotation
 from iloco.types import Trajectory
+from iloco.view import FIRST_CAMERA, SlamView
 
 log = logging.getLogger("iloco")
 
@@ -118,110 +119,48 @@ def estimate_phase(estimate: PoseEstimate) -> str:
     return str(estimate.info.get("phase", "vo"))
 
 
-def front_end(odometry: object) -> object:
-    """The visual front end inside a :class:`~iloco.slam.Slam`, else the odometry itself."""
-    front = getattr(odometry, "_front", None)
-    return front if front is not None else odometry
-
-
-def _call(obj: object, name: str) -> object | None:
-    attr = getattr(obj, name, None)
-    if attr is None:
-        return None
-    try:
-        return attr() if callable(attr) else attr
-    except Exception as err:  # the estimator's trouble is not the sink's to raise
-        log.debug("reading %s.%s failed: %s", type(obj).__name__, name, err)
-        return None
-
-
-def inlier_pixels(odometry: object) -> FloatArray | None:
+def inlier_pixels(view: SlamView) -> FloatArray | None:
     """The tracked features of the latest frame, (N, 2) pixels of the colour image, or None."""
-    px = _call(front_end(odometry), "last_inlier_pixels")
-    if px is None:
-        return None
-    px = np.asarray(px, dtype=float)
-    return px.reshape(-1, 2) if px.size else np.zeros((0, 2))
+    return _read(view, "inlier_pixels")
 
 
-def map_points(
-    odometry: object,
-    estimate: PoseEstimate | None = None,
-    frame_t: float | None = None,
-    max_points: int = 50_000,
-) -> FloatArray | None:
-    """The front end's map points in the estimator's world, (M, 3), every k-th past ``max_points``.
-
-    Inside a :class:`~iloco.slam.Slam` the front end keeps its own world (its first camera),
-    which the fused world differs from and drifts away from; the points are moved by
-    ``T_world_from_cam @ inv(T_fe_world_from_cam)`` of the latest frame (the Slam's estimate
-    and the front end's own pose of that frame, stamped ``frame_t``), so that the local map
-    sits around the camera the viewer shows. Without a matching front-end pose: None.
-    """
-    front = front_end(odometry)
-    pts = _call(front, "map_points_world")
-    if pts is None:
-        return None
-    pts = np.asarray(pts, dtype=float).reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) > max_points:
-        pts = pts[:: int(np.ceil(len(pts) / max_points))]
-    if front is odometry or estimate is None or estimate.info.get("phase") == "warmup":
-        return pts  # the estimator's own world (the Slam's warm-up poses are the front end's)
-    T_fe = _front_pose(front, frame_t)
-    if T_fe is None:
-        return None
-    T = np.asarray(estimate.T_world_from_cam, dtype=float) @ invert_pose(T_fe)
-    return transform_points(T, pts)
+def map_points(view: SlamView, max_points: int = 50_000) -> FloatArray | None:
+    """The local map's points in the world of the latest pose, (M, 3), every k-th past
+    ``max_points``; None when the estimator has none to show."""
+    return _read(view, "map_points", max_points)
 
 
-def _front_pose(front: object, frame_t: float | None) -> FloatArray | None:
-    """The front end's own pose of the frame stamped ``frame_t`` (its latest one)."""
-    if frame_t is None:
-        return None
-    traj = _call(front, "trajectory")
-    if not isinstance(traj, Trajectory) or len(traj) == 0:
-        return None
-    if abs(float(traj.timestamps[-1]) - float(frame_t)) > 1e-6:
-        return None  # the front end made no pose of this frame
-    return traj.poses[-1]
+def optimised_keyframes(view: SlamView) -> Trajectory | None:
+    """The optimised keyframes' camera poses so far (None without a pose graph)."""
+    return _read(view, "optimised_keyframes")
 
 
-def optimised_keyframes(odometry: object) -> Trajectory | None:
-    """The pose graph's keyframe camera poses so far, without disturbing the run.
-
-    A :class:`~iloco.slam.Slam` keeps its optimised keyframes in ``graph`` (device poses);
-    ``T_dev_from_cam`` turns them into camera poses. Front ends without a graph give None.
-    """
-    graph = getattr(odometry, "graph", None)
-    T_dev_from_cam = getattr(odometry, "T_dev_from_cam", None)
-    if graph is None or T_dev_from_cam is None or not hasattr(graph, "trajectory"):
-        return None
-    try:
-        if len(graph) == 0:
-            return None
-        traj = graph.trajectory()
-    except Exception as err:
-        log.debug("reading the pose graph failed: %s", err)
-        return None
-    poses = traj.poses @ np.asarray(T_dev_from_cam, dtype=float)
-    return Trajectory(traj.timestamps, poses, {"kind": "optimised keyframes", "body": "camera"})
+def loop_count(view: SlamView) -> int:
+    """How many loop closures the estimator holds (0 without any)."""
+    counts = _read(view, "counts")
+    return int(counts.loops) if counts is not None else 0
 
 
-def loop_count(odometry: object) -> int:
-    """How many loop closures the pose graph holds (0 without one)."""
-    graph = getattr(odometry, "graph", None)
-    n = getattr(graph, "num_loops", 0) if graph is not None else 0
-    try:
-        return int(n)
-    except (TypeError, ValueError):
-        return 0
+def keyframe_count(view: SlamView) -> int | None:
+    """How many keyframes the estimator made (None when it cannot say)."""
+    counts = _read(view, "counts")
+    return int(counts.keyframes) if counts is not None else None
 
 
-def world_frame(odometry: object) -> str:
+def world_frame(view: SlamView) -> str:
     """What the estimator says its world is (the camera's first frame when it does not say)."""
-    value = getattr(odometry, "world_frame", None)
-    return str(value) if isinstance(value, str) else "first camera (OpenCV axes)"
+    value = getattr(view, "world_frame", None)
+    return str(value) if isinstance(value, str) else FIRST_CAMERA
+
+
+def _read(view: SlamView, name: str, *args):
+    """``view.name(*args)``; None when the read fails (the estimator's trouble is not the
+    sink's to raise into the loop)."""
+    try:
+        return getattr(view, name)(*args)
+    except Exception as err:
+        log.debug("reading %s.%s failed: %s", type(view).__name__, name, err)
+        return None
 
 
 def decimate(n: int, max_count: int) -> NDArray[np.int64]:

@@ -206,7 +206,7 @@ class FoxgloveSink:
     def _publish_map(self, est, update: Update) -> None:
         if not self.map_channel.has_sinks():
             return
-        pts = map_points(update.odometry, est, update.event.t)
+        pts = map_points(update.view)
         if pts is None:
             return
         self.map_channel.log(point_cloud(self._fg, pts, self._stamp(est.t)))

@@ -298,7 +298,7 @@ class JsonLinesSink:
         est = update.estimate
         if est is None or (not self.imu_rate and estimate_phase(est) == "imu"):
             return
-        world = world_frame(update.odometry)
+        world = world_frame(update.view)
         if world != self._world:  # Slam's warm-up and fused worlds differ: say so in the stream
             self._world = world
             self.server.send(encode_line({"type": "world", "world_frame": world}))

@@ -205,13 +205,12 @@ class LiveRunner:
 
     def _release(self, loop: SlamLoop, counters: dict) -> None:
         """End the sinks of a session that wrote no outputs (their ports, files, viewers)."""
-        odometry = loop.odometry
-        online = getattr(odometry, "online_trajectory", odometry.trajectory)  # no final pass
         try:
-            trajectory = online()
+            trajectory = loop.estimator.online_trajectory()  # no final pass
         except Exception:  # a front end with nothing to give
             trajectory = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
         loop.sinks.finish(Finished(trajectory, trajectory, self.reference, {"live": counters}))
+        loop.estimator.close()
 
     def sessions(
         self, count: int | None = None, timeout: float | None = None

@@ -17,21 +17,12 @@ from collections.abc import Callable
 import numpy as np
 
 from iloco.phone.stats import RateMeter
-from iloco.publish.common import loop_count
+from iloco.publish.common import keyframe_count, loop_count
 from iloco.sinks import Finished, Update
 from iloco.types import RgbdFrame
 
 #: Latencies kept for the status' percentiles (the last few seconds at 30 frames/s).
 LATENCY_WINDOW = 90
-
-
-def _num(obj: object, *path: str, default: int = 0) -> int:
-    """An integer counter deep in an estimator (``slam.stats.keyframes``), else ``default``."""
-    for name in path:
-        obj = getattr(obj, name, None)
-        if obj is None:
-            return default
-    return int(obj) if isinstance(obj, (int, np.integer)) else default
 
 
 class LiveStatus:
@@ -92,9 +83,9 @@ class LiveStatus:
             if update.latency_s is not None and isinstance(event, RgbdFrame):
                 with self._lock:
                     self._latency.append(update.latency_s)
-            odometry = update.odometry
-            self.keyframes = _num(odometry, "stats", "keyframes", default=self.keyframes)
-            self.loops = loop_count(odometry)
+            keyframes = keyframe_count(update.view)
+            self.keyframes = self.keyframes if keyframes is None else keyframes
+            self.loops = loop_count(update.view)
         if self._rich is None and self.say is not None:
             now = time.monotonic()
             if now >= self._next_line:

@@ -53,6 +53,7 @@ from iloco.publish.common import (
 )
 from iloco.sinks import Finished, Update
 from iloco.types import ImuSample, RgbdFrame
+from iloco.view import SlamView
 
 log = logging.getLogger("iloco")
 
@@ -306,7 +307,7 @@ class RerunSink:
     def _log_pose(self, update: Update) -> None:
         rr, rec = self._rr, self.rec
         est = update.estimate
-        world = world_frame(update.odometry)
+        world = world_frame(update.view)
         if world != self._world:
             self._world = world
             coords = (
@@ -351,7 +352,7 @@ class RerunSink:
     def _log_frame(self, update: Update, frame: RgbdFrame) -> None:
         t = float(frame.t)
         if frame.colour is not None and self._image.ready(t):
-            px = inlier_pixels(update.odometry) if update.estimate is not None else None
+            px = inlier_pixels(update.view) if update.estimate is not None else None
             px = None if px is None else px.copy()  # the front end may reuse its array
             self._run("image", lambda: self._log_image(t, frame, px))
         if frame.depth is not None and self._depth.ready(t):
@@ -410,8 +411,8 @@ class RerunSink:
 
     def _log_slam_state(self, update: Update) -> None:
         rr, rec = self._rr, self.rec
-        est, odometry = update.estimate, update.odometry
-        loops = loop_count(odometry)
+        est, view = update.estimate, update.view
+        loops = loop_count(view)
         new_loop = loops > self._loops
         if new_loop:
             rec.log("events", rr.TextLog(f"loop closure ({loops} in the graph)", level="INFO"))
@@ -420,15 +421,15 @@ class RerunSink:
         if "loop" in update.info:
             rec.log("events", rr.TextLog(f"loop: {update.info['loop']}", level="INFO"))
         if new_loop or self._optimised.ready(est.t):
-            self._log_optimised(odometry)
+            self._log_optimised(view)
         if est.keyframe and self._map.ready(est.t):
-            pts = map_points(odometry, est, update.event.t, self.max_map_points)
+            pts = map_points(view, self.max_map_points)
             if pts is not None and len(pts):
                 rec.log("world/map", rr.Points3D(pts, colors=[(200, 200, 200)], radii=[0.01]))
                 self.counts["map"] += 1
 
-    def _log_optimised(self, odometry: object) -> None:
-        traj = optimised_keyframes(odometry)
+    def _log_optimised(self, view: SlamView) -> None:
+        traj = optimised_keyframes(view)
         if traj is None or len(traj) < 2:
             return
         strip = self._rr.LineStrips3D([traj.positions], colors=[OPTIMISED_COLOUR], radii=[0.008])

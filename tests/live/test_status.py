@@ -10,16 +10,16 @@ from iloco.phone.live import LiveSession
 from iloco.realtime.status import LiveStatus
 from iloco.sinks import Finished, Update
 from iloco.types import ImuSample, Intrinsics, RgbdFrame, Trajectory
+from iloco.view import NoView, ViewCounts
 
 K = Intrinsics(8.0, 8.0, 3.5, 2.5, 8, 6)
 
 
-class FakeSlam:
-    class stats:  # noqa: N801  (what Slam.stats offers)
-        keyframes = 3
+class FakeSlam(NoView):
+    """A read model with three keyframes and one loop so far."""
 
-    class graph:  # noqa: N801
-        num_loops = 1
+    def counts(self) -> ViewCounts:
+        return ViewCounts(keyframes=3, loops=1)
 
 
 def frame(t: float) -> RgbdFrame:
@@ -57,7 +57,7 @@ def test_status_draws_a_table_on_a_terminal():
     console = Console(force_terminal=True, width=100, record=True)
     status = LiveStatus("session-2", None, console=console).start()
     est = PoseEstimate(0.0, np.eye(4), TrackingState.LOST)
-    status.update(Update(frame(0.0), est, object(), 0.05))
+    status.update(Update(frame(0.0), est, NoView(), 0.05))
     status.stop()
     text = console.export_text()
     assert "iloco live: session-2" in text and "lost" in text and "keyframes / loops" in text

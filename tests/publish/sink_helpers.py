@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from iloco.estimator import FrontEndView
 from iloco.geometry import make_pose, so3_exp
 from iloco.odometry.base import PoseEstimate, TrackingState
 from iloco.sinks import Finished, SinkGroup, Update
 from iloco.types import ImuSample, Intrinsics, RgbdFrame, Trajectory
+from iloco.view import ViewCounts
 
 FRAME_HZ = 10
 IMU_PER_FRAME = 5
@@ -67,6 +69,20 @@ class FakeGraph:
     def trajectory(self) -> Trajectory:
         t = np.array(self.times)
         return Trajectory(t, np.array([pose_at(x) for x in t]).reshape(-1, 4, 4))
+
+
+class FakeView(FrontEndView):
+    """The fake's read model: its graph's keyframes as camera poses, and its loops."""
+
+    def optimised_keyframes(self) -> Trajectory | None:
+        graph = self._front.graph
+        if len(graph) == 0:
+            return None
+        traj = graph.trajectory()
+        return Trajectory(traj.timestamps, traj.poses @ self._front.T_dev_from_cam)
+
+    def counts(self) -> ViewCounts:
+        return ViewCounts(keyframes=len(self._front.graph), loops=self._front.graph.num_loops)
 
 
 class FakeOdometry:
@@ -136,7 +152,7 @@ def run_session(sinks, n_frames: int = 20, imu_poses: bool = False, on_update=No
     group = SinkGroup(list(sinks))
     for k, event in enumerate(events(n_frames)):
         est = odometry.process(event)
-        group.update(Update(event, est, odometry, latency_s=0.004 if est else None))
+        group.update(Update(event, est, FakeView(odometry), latency_s=0.004 if est else None))
         if on_update is not None:
             on_update(k, est)
     final = odometry.trajectory()

@@ -6,27 +6,28 @@ import threading
 
 import numpy as np
 
+from iloco.estimator import FrontEndView
 from iloco.geometry import (
-    invert_pose,
     make_pose,
     quat_from_rotation,
     rotation_from_quat,
     so3_exp,
-    transform_points,
 )
-from iloco.odometry.base import PoseEstimate
 from iloco.publish.common import (
     LatestWorker,
     Throttle,
     decimate,
     inlier_pixels,
     jpeg,
+    keyframe_count,
     loop_count,
     map_points,
     optimised_keyframes,
     pose_fields,
+    world_frame,
 )
 from iloco.types import Trajectory
+from iloco.view import NoView, ViewCounts
 
 
 def test_throttle_lets_one_through_per_period_and_restarts_when_time_goes_back():
@@ -80,79 +81,57 @@ def test_jpeg_downscales_to_the_width_asked():
     assert scale == 1.0
 
 
-class _Front:
-    """A front end in its own world: map points and its trajectory."""
+class _View(NoView):
+    """A read model with points, pixels, optimised keyframes and two loops."""
 
-    def __init__(self, points, times, poses) -> None:
+    def __init__(self, points, keyframes=None) -> None:
         self.points = points
-        self.traj = Trajectory(np.array(times), np.array(poses))
-        self.last_inlier_pixels = np.array([[1.0, 2.0], [3.0, 4.0]])
+        self.keyframes = keyframes
 
-    def map_points_world(self):
-        return self.points
+    def map_points(self, max_points=50_000):
+        return self.points[:max_points]
 
-    def trajectory(self):
-        return self.traj
+    def inlier_pixels(self):
+        return np.array([[1.0, 2.0], [3.0, 4.0]])
 
+    def optimised_keyframes(self):
+        return self.keyframes
 
-class _Graph:
-    num_loops = 2
-
-    def __init__(self, traj):
-        self.traj = traj
-
-    def __len__(self):
-        return len(self.traj)
-
-    def trajectory(self):
-        return self.traj
+    def counts(self):
+        return ViewCounts(keyframes=5, loops=2)
 
 
-class _Slam:
-    """What the sinks read of :class:`iloco.slam.Slam`: ``_front``, ``graph``, extrinsics."""
+def test_the_sinks_read_the_view_and_reads_never_raise():
+    pts = np.random.default_rng(1).normal(size=(50, 3))
+    kfs = Trajectory(np.array([0.0, 0.5]), np.array([np.eye(4), make_pose(None, [1.0, 0, 0])]))
+    view = _View(pts, kfs)
+    np.testing.assert_allclose(map_points(view, max_points=20), pts[:20])
+    np.testing.assert_allclose(inlier_pixels(view), [[1.0, 2.0], [3.0, 4.0]])
+    assert optimised_keyframes(view) is kfs
+    assert loop_count(view) == 2 and keyframe_count(view) == 5
 
-    def __init__(self, front, graph=None) -> None:
-        self._front = front
-        self.graph = graph
-        self.T_dev_from_cam = make_pose(so3_exp([0.0, 0.0, np.pi / 2]), [0.01, 0.0, 0.0])
+    class Broken(NoView):
+        def map_points(self, max_points=50_000):
+            raise RuntimeError("not now")
 
-    def trajectory(self):  # the real one would end the run: the sinks must never call it
-        raise AssertionError("Slam.trajectory() called by a sink")
-
-
-def test_map_points_are_moved_from_the_front_ends_world_into_the_slams():
-    rng = np.random.default_rng(1)
-    pts = rng.normal(size=(50, 3))
-    T_fe = make_pose(so3_exp([0.1, 0.2, 0.3]), [0.5, 0.0, 0.2])  # front end's pose of the frame
-    T_world = make_pose(so3_exp([-0.4, 0.0, 0.1]), [2.0, 1.0, 0.0])  # the Slam's pose of it
-    slam = _Slam(_Front(pts, [0.9, 1.0], [np.eye(4), T_fe]))
-    fused = PoseEstimate(1.0 - 0.02, T_world, info={"phase": "fused"})  # time offset applied
-    moved = map_points(slam, fused, frame_t=1.0)
-    np.testing.assert_allclose(moved, transform_points(T_world @ invert_pose(T_fe), pts))
-    # The camera sees the map points where the front end saw them.
-    np.testing.assert_allclose(
-        transform_points(invert_pose(T_world), moved), transform_points(invert_pose(T_fe), pts)
-    )
-    warmup = PoseEstimate(1.0, T_fe, info={"phase": "warmup"})  # the front end's own world
-    np.testing.assert_allclose(map_points(slam, warmup, frame_t=1.0), pts)
-    assert map_points(slam, fused, frame_t=1.1) is None  # no front-end pose of that frame
-    assert len(map_points(slam, warmup, max_points=20)) <= 20
-    np.testing.assert_allclose(inlier_pixels(slam), [[1.0, 2.0], [3.0, 4.0]])
-
-
-def test_optimised_keyframes_are_camera_poses_and_reads_never_raise():
-    dev = Trajectory(np.array([0.0, 0.5]), np.array([np.eye(4), make_pose(None, [1.0, 0, 0])]))
-    slam = _Slam(_Front(np.zeros((0, 3)), [0.0], [np.eye(4)]), graph=_Graph(dev))
-    cams = optimised_keyframes(slam)
-    np.testing.assert_allclose(cams.poses, dev.poses @ slam.T_dev_from_cam)
-    assert loop_count(slam) == 2
-
-    class Broken:
-        graph = None
-
-        def map_points_world(self):
+        def counts(self):
             raise RuntimeError("not now")
 
     assert map_points(Broken()) is None
-    assert optimised_keyframes(Broken()) is None and loop_count(Broken()) == 0
-    assert inlier_pixels(Broken()) is None
+    assert loop_count(Broken()) == 0 and keyframe_count(Broken()) is None
+    assert world_frame(object()) == "first camera (OpenCV axes)"
+
+
+def test_a_front_ends_view_thins_its_map_and_counts_its_keyframes():
+    class Front:
+        keyframes = [0.0, 1.0, 2.0]
+        last_inlier_pixels = np.array([1.0, 2.0, 3.0, 4.0])
+
+        def map_points_world(self):
+            return np.vstack([np.arange(300.0).reshape(100, 3), [[np.nan, 0, 0]]])
+
+    view = FrontEndView(Front())
+    pts = view.map_points(max_points=30)
+    assert 25 <= len(pts) <= 30 and np.all(np.isfinite(pts))
+    np.testing.assert_allclose(view.inlier_pixels(), [[1.0, 2.0], [3.0, 4.0]])
+    assert view.counts() == ViewCounts(keyframes=3) and view.optimised_keyframes() is None

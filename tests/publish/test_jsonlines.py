@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from sink_helpers import FakeOdometry, events, pose_at, run_session
+from sink_helpers import FakeOdometry, FakeView, events, pose_at, run_session
 
 from iloco.geometry import quat_from_rotation
 from iloco.publish.jsonlines import JsonLinesServer, JsonLinesSink, encode_line
@@ -143,7 +143,7 @@ def test_a_late_client_gets_the_hello_then_the_poses_from_then_on():
             client = _connect(sink.server.port)
             _wait(lambda: sink.server.client_count == 1)
         est = odometry.process(event)
-        group.update(Update(event, est, odometry))
+        group.update(Update(event, est, FakeView(odometry)))
     sink.server.send(encode_line({"type": "end"}))
     lines = _read_lines(client)
     client.close()

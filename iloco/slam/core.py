@@ -1,0 +1,404 @@
+"""The online Slam object: a visual front end and the IMU fused in GTSAM, one event at a time.
+
+**Flow.** Every frame goes to the visual front end (RGB-D VO; depth ICP for depth-only
+sources) at once, with the gyro's rotation since the previous frame when it takes one
+(:mod:`~iloco.slam.gyro_hint`). The IMU is buffered. For at least ``time_offset.window_s``
+seconds the pipeline is *warming up*: it emits the front end's poses while it gathers what
+fusion needs, then
+
+1. takes the camera-IMU **time offset** from the online estimator once its standard error is
+   below ``time_offset.max_sigma_s``, and from then on moves every frame to its capture time
+   on the IMU clock (``t = capture - offset``; ``capture``: the stamp without its jitter).
+   The estimate keeps being refined while fusing; the final outputs take the session's
+   (:mod:`~iloco.slam.timing`);
+2. **initialises** the smoother at the first tracked frame: attitude from the front end's
+   rotations and the accelerometer, velocity from the front end's first positions, the gyro
+   bias from a still start; gravity-removed input runs with gravity 0 in the first camera's
+   frame (:mod:`~iloco.slam.startup`, a pure function of the warm-up);
+3. replays the buffered frames and IMU through the smoother and goes on live. The warm-up's
+   buffers are dropped then: from here on nothing grows with time but the outputs.
+
+**Fusion.** Smoother keyframes are the front end's keyframes plus one every
+``keyframe_interval_s``, measured by the front end's own relative poses
+(:mod:`~iloco.slam.keyframe_fusion`). Each new smoother keyframe is a keyframe of the global
+:class:`~iloco.backend.pose_graph.PoseGraph` (:meth:`Slam._new_keyframe`, the one place they
+are made), whose odometry is the smoother's estimates ``pose_graph.delay_s`` late
+(:mod:`~iloco.slam.graph_feed`); :meth:`Slam.add_loop` is where loop closures come in.
+
+**Estimates.** Every frame gives one (``info["phase"]``: "warmup", then "fused"); once fusing,
+every IMU sample gives one too (``"imu"``): the latest fused frame carried forward by the
+samples since (:class:`~iloco.backend.live.ImuPropagator`), so the live pose moves at IMU
+rate. IMU-rate estimates are only emitted, never part of the trajectories.
+
+**Outputs** (camera poses, capture times on the IMU clock, :mod:`~iloco.slam.outputs`):
+:meth:`Slam.online_trajectory`, the frames' estimates as emitted (the warm-up's moved once into
+the fused world); :meth:`Slam.final_trajectory`: every fused frame, moved with its keyframe by
+the pose graph's correction and stamped with the final offset.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from iloco.backend.imu_params import imu_params_for
+from iloco.backend.pose_graph import PoseGraph
+from iloco.backend.smoother import VisualInertialSmoother
+from iloco.config import KeyframeStoreConfig, SlamConfig, for_source
+from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose
+from iloco.keyframes import KeyframeImages, KeyframeStore
+from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
+from iloco.odometry.factory import make_odometry
+from iloco.run_files import RunFiles, write_json
+from iloco.slam.graph_feed import GraphFeed
+from iloco.slam.gyro_hint import GyroHint
+from iloco.slam.keyframe_fusion import KeyframeFusion
+from iloco.slam.outputs import FrameLog, trajectory_meta, world_frame
+from iloco.slam.records import TRACKED, FrameRecord
+from iloco.slam.startup import start_state
+from iloco.slam.stats import Stats
+from iloco.slam.timing import FrameTiming
+from iloco.slam.view import SlamReadModel
+from iloco.trajectory_io import write_tum
+from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
+
+FloatArray = NDArray[np.float64]
+
+
+def dev_from_cam(metadata: dict) -> FloatArray:
+    """``T_dev_from_cam``: the source's stated extrinsics (EuRoC) or the iPhone rotation."""
+    T = metadata.get("T_body_from_camera")
+    if T is not None:
+        return np.asarray(T, dtype=float).reshape(4, 4)
+    return make_pose(R_CAM_FROM_DEV.T)
+
+
+def front_end_kind(config: SlamConfig, frame: RgbdFrame) -> str:
+    """The front end for these settings: RGB-D VO, or depth ICP for depth-only frames."""
+    if config.front_end != "auto":
+        return config.front_end
+    return "vo" if frame.colour is not None else "icp"
+
+
+def _timing(name: str, doc: str) -> property:
+    return property(lambda self: getattr(self.timing, name), doc=doc)
+
+
+class Slam:
+    """Visual-inertial SLAM over events (``mode = "fused"``); implements :class:`Odometry`.
+
+    ``metadata``: the source's (extrinsics, which IMU, the world it states); ``front_end``:
+    a ready-made front end instead of the configured one.
+    """
+
+    mode = "fused"
+    time_offset = _timing("start_estimate", "The offset estimate fusion started with.")
+    time_offset_refined = _timing("refined", "The latest estimate (the session's, finished).")
+    offset_s = _timing("offset_s", "The offset in use (s); the final one after finish.")
+    offset_start_s = _timing("offset_start_s", "The offset fusion started with (s).")
+    offset_history = _timing("history", "(frame stamp, offset from then) of each refinement.")
+    frame_clock = _timing("clock", "Frame stamps put back on the camera's grid, or None.")
+
+    def __init__(
+        self,
+        config: SlamConfig | None = None,
+        metadata: dict | None = None,
+        front_end: Odometry | None = None,
+    ) -> None:
+        self.metadata = dict(metadata or {})
+        self.config = cfg = for_source(config or SlamConfig(), self.metadata)
+        self._front = front_end
+        self.T_dev_from_cam = dev_from_cam(self.metadata)
+        self._T_cam_from_dev = invert_pose(self.T_dev_from_cam)
+        self.imu_params = imu_params_for(cfg.smoother.imu, self.metadata)
+        self.gravity_removed: bool | None = None
+        R_cam_from_dev = self._T_cam_from_dev[:3, :3]
+        self.timing = FrameTiming(cfg.time_offset, R_cam_from_dev, cfg.init.gravity_window_s)
+        self.hint = GyroHint(cfg.gyro_hint, R_cam_from_dev)
+        self.stats = Stats()
+        self.log = FrameLog()
+        self.init_info: dict = {}
+        self.graph = PoseGraph()
+        #: Every pose-graph keyframe of the session (:mod:`iloco.keyframes`).
+        self.keyframes = KeyframeStore(self._keyframe_pose, _pictures(cfg.keyframes))
+        #: What sinks may read (:class:`iloco.view.SlamView`).
+        self.view = SlamReadModel(self)
+        self.fusion = KeyframeFusion(cfg.smoother, self.T_dev_from_cam, self.stats)
+        self.feed: GraphFeed | None = None  # once fusing
+        # The warm-up's buffers, dropped once fusion starts.
+        self._frames: list[FrameRecord] = []
+        self._imu_log: list[ImuSample] = []
+        self._last_imu_t = -np.inf
+        self._T_world_from_fe = np.eye(4)
+        self._finished = False
+
+    @property
+    def smoother(self) -> VisualInertialSmoother | None:
+        return self.fusion.smoother
+
+    @property
+    def front_end(self) -> Odometry | None:
+        """The visual front end (None before the first frame chose it)."""
+        return self._front
+
+    # --- the Odometry protocol ---------------------------------------------------------
+    @property
+    def fusing(self) -> bool:
+        return self.fusion.started
+
+    def process(self, event: Event) -> PoseEstimate | None:
+        """Consume one event; a frame gives an estimate, and so does an IMU sample once
+        fusing (the live pose at IMU rate, ``info["phase"] == "imu"``)."""
+        if isinstance(event, ImuSample):
+            return self._process_imu(event)
+        if not isinstance(event, RgbdFrame):
+            return None
+        self.stats.frames += 1
+        clock = {"t": event.t}
+        capture = self.timing.capture(event.t)  # once per frame: the clock learns from it
+        start = time.perf_counter()
+        front = self._front_end(event)
+        hint = self._rotation_hint(capture) if self.hint.taken_by(front) else None
+        est = front.process(event) if hint is None else front.process(event, rotation_hint=hint)
+        clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
+        out = None
+        if est is not None:
+            t_back = time.perf_counter()
+            self.timing.add_frame(capture, est.T_world_from_cam, est.state in TRACKED)
+            if not self.fusing:
+                # The warm-up does not hold its images (seconds of colour): its replayed
+                # keyframes keep only those of the front end's keyframes (their snapshots).
+                out = self._warm_up(FrameRecord(event.t, est, capture), clock)
+            else:
+                self.timing.refine(event.t)
+                out = self._fuse(FrameRecord(event.t, est, capture, event), clock)
+                self.fusion.restart_live(out.t, out.T_world_from_cam @ self._T_cam_from_dev)
+            fused = out.info.get("phase") == "fused"
+            self.view.frame_placed(out.T_world_from_cam, est.T_world_from_cam if fused else None)
+            clock["back_end_ms"] = 1e3 * (time.perf_counter() - t_back)
+        clock["total_ms"] = 1e3 * (time.perf_counter() - start)
+        self.stats.per_frame.append(clock)
+        return out
+
+    def prepare(self, frame: RgbdFrame) -> None:
+        """HOOK (prefetch, :func:`iloco.pipeline.prefetched`): the front end's ``prepare``
+        (the frame made ready ahead, on a worker thread), when it has one."""
+        prepare = getattr(self._front_end(frame), "prepare", None)
+        if prepare is not None:
+            prepare(frame)
+
+    def trajectory(self) -> Trajectory:
+        """The final (pose-graph) camera trajectory."""
+        return self.final_trajectory()
+
+    def add_loop(
+        self, i: int, j: int, T_i_from_j: FloatArray, covariance: FloatArray, **kwargs
+    ) -> None:
+        """A loop closure between keyframes ``i`` and ``j`` (device frames, ``(omega, v)``
+        covariance); it goes to the global pose graph, never to the smoother."""
+        self.graph.add_loop(i, j, T_i_from_j, covariance, **kwargs)
+        self.graph.optimise()
+
+    def keyframe_times(self) -> list[float]:
+        return [k.t for k in self.fusion.keyframes]
+
+    # --- the warm-up and the start -------------------------------------------------------
+    def _front_end(self, frame: RgbdFrame) -> Odometry:
+        if self._front is None:
+            self._front = make_odometry(front_end_kind(self.config, frame), self.config)
+        return self._front
+
+    def _warm_up(self, rec: FrameRecord, clock: dict) -> PoseEstimate:
+        """A frame before fusion: buffered, and fusion starts when it may (the fused estimate
+        of this frame then); else the front end's pose, stamped with the fixed offset."""
+        t = rec.capture - self.config.time_offset.fixed_s  # before the start re-grids it
+        self._frames.append(rec)
+        first = self._frames[0].stamp
+        if self._imu_log and len(self._frames) >= 2 and self.timing.ready(rec.stamp, first):
+            t0 = time.perf_counter()
+            out = self._start_fusion()  # replays the buffered frames, this one too
+            clock["start_fusion_ms"] = 1e3 * (time.perf_counter() - t0)
+            if out is not None:
+                self.log.emitted(out.t, out.T_world_from_cam, "fused")
+                return out
+        return self.log.warmup(rec, t)
+
+    def _start_fusion(self) -> PoseEstimate | None:
+        """Initialise the smoother and replay the warm-up through it; the estimate of the
+        last frame (None when no frame can start it yet)."""
+        cfg, frames, imu = self.config, self._frames, self._imu_log
+        start = start_state(
+            frames,
+            imu,
+            self.timing.start(frames),
+            self._T_cam_from_dev,
+            bool(self.gravity_removed),
+            cfg.init,
+            corrected_gyro_bias_sigma=self.imu_params.corrected_gyro_bias_sigma,
+            sigma_bias_gyro=cfg.smoother.sigma_bias_gyro,
+        )
+        if start is None:
+            return None
+        self._T_world_from_fe, self.init_info = start.T_world_from_fe, start.info
+        first, vo = frames[start.first], getattr(self._front, "mode", None) == "vo"
+        state = self.fusion.begin(start, first, imu[start.imu_from :], self.imu_params, vo)
+        self.feed = GraphFeed(self.graph, self.smoother, self.fusion.keyframes, cfg.pose_graph)
+        self._new_keyframe(0, start.t0, first, state.T_world_from_dev)
+        T0 = state.T_world_from_dev @ self.T_dev_from_cam
+        last = self.log.fused_frame(first, start.t0, T0, 0, "fused", True, replay=True)
+        for rec in frames[start.first + 1 :]:
+            last = self._fuse(rec, {}, replay=True)
+        # The warm-up's buffers are no longer needed: nothing may grow with the session.
+        self._frames, self._imu_log = [], []
+        self.fusion.restart_live(last.t, last.T_world_from_cam @ self._T_cam_from_dev)
+        return last
+
+    # --- fusion --------------------------------------------------------------------------
+    def _fuse(self, rec: FrameRecord, clock: dict, replay: bool = False) -> PoseEstimate:
+        """A frame through the smoother (a keyframe when it is one): its fused estimate."""
+        t = rec.capture - self.timing.offset_s
+        t_start = time.perf_counter()
+        state = self.fusion.add_frame(rec, t)
+        if state is not None:
+            self._new_keyframe(state.index, t, rec, state.T_world_from_dev)
+        T_world_cam, pose_from = self.fusion.pose(rec, t, state)
+        clock["smoother_ms"] = 1e3 * (time.perf_counter() - t_start)
+        if state is not None:
+            t_graph = time.perf_counter()
+            self.feed.keyframe_added(state.index)
+            clock["pose_graph_ms"] = 1e3 * (time.perf_counter() - t_graph)
+        kf = self.fusion.latest.index
+        return self.log.fused_frame(rec, t, T_world_cam, kf, pose_from, state is not None, replay)
+
+    def _new_keyframe(self, index: int, t: float, rec: FrameRecord, T_world_from_dev) -> None:
+        """THE place each pose-graph keyframe is made, the start's (0) and every smoother
+        keyframe's after it: ``index``, ``t`` (IMU clock), the front end's ``rec.estimate``,
+        the images ``rec.frame`` (None for those replayed from the warm-up) and the device
+        pose ``T_world_from_dev`` (the smoother's, as the keyframe is new)."""
+        self.graph.add_keyframe(index, t, T_world_from_dev)
+        est = rec.estimate
+        measured_from = [] if est.ref_t is None else [est.ref_t, *(a.ref_t for a in est.anchors)]
+        T_world_cam = T_world_from_dev @ self.T_dev_from_cam
+        self.keyframes.add(index, t, rec.stamp, T_world_cam, rec.frame, est.snapshot, measured_from)
+
+    def _keyframe_pose(self, index: int) -> FloatArray | None:
+        """Keyframe ``index``'s optimised camera pose (None before the graph holds it)."""
+        if index >= len(self.graph):
+            return None
+        return self.graph.pose(index) @ self.T_dev_from_cam
+
+    # --- the IMU -------------------------------------------------------------------------
+    def _process_imu(self, event: ImuSample) -> PoseEstimate | None:
+        start = time.perf_counter()
+        self.stats.imu += 1
+        if self.gravity_removed is None:
+            self.gravity_removed = bool(event.gravity_removed)
+        if event.t <= self._last_imu_t:
+            return None  # repeated or out of order: the smoother would drop it too
+        self._last_imu_t = event.t
+        self.timing.add_imu(event.t, event.gyro)
+        self.hint.add_imu(event)
+        if not self.fusing:
+            self._imu_log.append(event)
+            return None
+        T_wd = self.fusion.add_imu(event)
+        if T_wd is None:
+            return None
+        T_wc = T_wd @ self.T_dev_from_cam
+        out = PoseEstimate(event.t, T_wc, TrackingState.OK, info={"phase": "imu"})
+        self.stats.add_imu_estimate(1e3 * (time.perf_counter() - start))
+        return out
+
+    def _rotation_hint(self, capture: float) -> FloatArray | None:
+        return self.hint.rotation(capture - self.timing.hint_offset(), self._hint_bias)
+
+    def _hint_bias(self) -> FloatArray:
+        if self.fusing:
+            return self.smoother.state().bias_gyro
+        return self.hint.warmup_bias(self._imu_log, self.gravity_removed, self.config.init)
+
+    # --- outputs -----------------------------------------------------------------------
+    @property
+    def world_frame(self) -> str:
+        return world_frame(bool(self.gravity_removed), self.fusing)
+
+    def _meta(self, kind: str, offset: float | None) -> dict:
+        return trajectory_meta(self.mode, kind, self.world_frame, self.gravity_removed, offset)
+
+    def online_trajectory(self) -> Trajectory:
+        """What was emitted for the frames, causally (see the module docstring)."""
+        start, fixed = self.timing.offset_start_s, self.config.time_offset.fixed_s
+        meta = self._meta("online", start)
+        return self.log.online_trajectory(self._T_world_from_fe, start, fixed, meta)
+
+    def finish(self) -> None:
+        """End of the stream: start fusion if it never did, take the whole session's time
+        offset for the final outputs, flush the pose graph."""
+        if self._finished:
+            return
+        if not self.fusing and self._frames and self._imu_log:
+            self._start_fusion()
+        self.timing.finish()
+        if self.fusing:
+            self.feed.flush(final=True)
+            self.graph.optimise()
+        self._finished = True
+
+    def final_trajectory(self) -> Trajectory:
+        """Every fused frame, moved with its keyframe by the pose graph's correction, at
+        ``stamp - final offset``."""
+        self.finish()
+        if not self.log.fused:
+            return self.online_trajectory()
+        meta = self._meta("final (pose graph)", self.offset_s)
+        return self.log.final_trajectory(self.fusion.keyframes, self.graph, self.offset_s, meta)
+
+    def summary(self) -> dict:
+        return {
+            **self.timing.summary(),
+            "init": self.init_info,
+            "imu_params": self.imu_params.name,
+            "world_frame": self.world_frame,
+            **self.stats.counts(),
+            "pose_graph_loops": self.graph.num_loops,
+        }
+
+    def timings(self) -> dict:
+        """Per-stage statistics (ms) and the per-frame record (:meth:`Stats.timings`)."""
+        return self.stats.timings()
+
+    # --- the Estimator interface (iloco.estimator) --------------------------------------
+    def is_step(self, event: Event) -> bool:
+        """Frames are the steps a run counts (not the IMU-rate estimates between them)."""
+        return isinstance(event, RgbdFrame)
+
+    def report(self) -> dict:
+        """What ``run.json`` says of the fusion (and the keyframe store's cost)."""
+        summary = self.summary()
+        if self.keyframes.images is not None:
+            self.keyframes.images.flush()
+        summary["keyframe_store"] = self.keyframes.cost()
+        return {"fused": summary, "world_frame": self.world_frame}
+
+    def write_outputs(self, folder: Path) -> None:
+        """The online trajectory and the timings, beside the final trajectory."""
+        files = RunFiles(folder)
+        online = self.online_trajectory()
+        if len(online):
+            header = "iloco run --mode fused: online (causal) camera poses"
+            write_tum(files.online, online, header=header)
+        write_json(files.timings, self.timings(), indent=1)
+
+    def close(self) -> None:
+        """Release the keyframe store's writer (and its temporary pictures)."""
+        self.keyframes.close()
+
+
+def _pictures(config: KeyframeStoreConfig) -> KeyframeImages | None:
+    """Where the keyframe store puts the pictures (None: they are not kept)."""
+    if not config.keep_pictures:
+        return None
+    return KeyframeImages(config.pictures_folder, png_level=config.png_level)
