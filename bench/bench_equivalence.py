@@ -13,6 +13,11 @@ the baseline.
     git worktree add /tmp/base HEAD
     PYTHONPATH=/tmp/base python bench/bench_equivalence.py --out /tmp/eq-base
     python bench/bench_equivalence.py --out /tmp/eq-new --compare /tmp/eq-base
+
+``--benches`` adds the inputs and calls of ``bench/bench_fused.py`` (60 s room loop with the
+app's stamps and Stray, through ``Slam`` with the prefetch) and ``bench/bench_vo.py`` (60 s
+room loop, textureless and fast turns, and the 3D Scanner head, through ``RgbdOdometry``
+with and without its ICP fallback), with only the calls both versions have.
 """
 
 from __future__ import annotations
@@ -51,6 +56,66 @@ SHARED_CASES: dict[str, tuple[list[str], list[str]]] = {
     "euroc-v1_01-micro": (["fused", "vo", "imu"], []),
     "kinect-rgbd-5": (["vo", "icp"], ["fx=518", "fy=519", "cx=325.5", "cy=253.5"]),
 }
+
+
+#: bench_fused's and bench_vo's runs: (name, source, options, estimator) for :func:`bench_worker`.
+BENCH_CASES = [
+    ("bench-fused-room-60", "sim:room-loop", {"duration": 60.0, "timing": "app"}, "slam"),
+    ("bench-fused-stray", "iphone-stray-16s", {}, "slam"),
+    *(
+        (f"bench-vo-{scenario}-60{suffix}", f"sim:{scenario}", {"duration": 60.0}, kind)
+        for scenario in ("room-loop", "textureless", "fast-turns")
+        for suffix, kind in (("", "vo"), ("-no-icp", "vo-no-icp"))
+    ),
+    ("bench-vo-3dscanner", "iphone-3dscanner-head", {}, "vo"),
+    ("bench-vo-3dscanner-no-icp", "iphone-3dscanner-head", {}, "vo-no-icp"),
+]
+
+
+def bench_worker(out: Path, source: str, options: dict, kind: str) -> None:
+    """One bench run in this process (whatever code it imports); its trajectories as TUM."""
+    from iloco.pipeline import prefetched
+    from iloco.sources.registry import open_source
+    from iloco.trajectory_io import write_tum
+
+    if not source.startswith("sim:"):
+        source = str(SHARED / source)
+    src = open_source(source, **options)
+    out.mkdir(parents=True, exist_ok=True)
+    if kind == "slam":
+        from iloco.slam import Slam
+
+        slam = Slam(metadata=src.metadata)
+        for event in prefetched(src.events(), slam.prepare, separate_reader=True):
+            slam.process(event)
+        slam.finish()
+        write_tum(out / FILES[0], slam.final_trajectory())
+        write_tum(out / FILES[1], slam.online_trajectory())
+        return
+    from iloco.odometry.rgbd import RgbdOdometry
+
+    vo = RgbdOdometry(fallback="auto" if kind == "vo" else None)
+    for event in src.events():
+        vo.process(event)
+    write_tum(out / FILES[0], vo.trajectory())
+
+
+def run_bench_case(out: Path, source: str, options: dict, kind: str) -> dict:
+    code = (
+        "import json, sys; from pathlib import Path; sys.path.insert(1, sys.argv[1]);"
+        "from bench_equivalence import bench_worker;"
+        "bench_worker(Path(sys.argv[2]), sys.argv[3], json.loads(sys.argv[4]), sys.argv[5])"
+    )
+    cmd = [sys.executable, "-c", code, str(ROOT / "bench"), str(out), source]
+    cmd += [json.dumps(options), kind]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=out.parent)
+    result = {"cmd": [source, kind, options], "rc": proc.returncode}
+    result["wall_s"] = time.perf_counter() - t0
+    if proc.returncode:
+        result["stderr_tail"] = proc.stderr[-2000:]
+    result["files"] = {name: sha256(out / name) for name in FILES if (out / name).exists()}
+    return result
 
 
 def cases(full: bool) -> list[tuple[str, str, str, list[str]]]:
@@ -102,6 +167,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--compare", type=Path, help="a manifest folder of an earlier run")
     ap.add_argument("--full", action="store_true", help="add the 60 s room loop (fused)")
+    ap.add_argument("--benches", action="store_true", help="add bench_fused's and bench_vo's")
     ap.add_argument("--only", nargs="*", help="case names to run")
     args = ap.parse_args()
     args.out = args.out.resolve()
@@ -122,6 +188,14 @@ def main() -> None:
         if args.only and name not in args.only:
             continue
         manifest[name] = run_case(args.out / name, source, mode, options)
+        print(f"{name:32s} rc={manifest[name]['rc']} {manifest[name]['wall_s']:6.1f} s", flush=True)
+    for name, source, options, kind in BENCH_CASES if args.benches else []:
+        if args.only and name not in args.only:
+            continue
+        if not source.startswith("sim:") and not (SHARED / source).exists():
+            print(f"skip {name}: {SHARED / source} is absent")
+            continue
+        manifest[name] = run_bench_case(args.out / name, source, options, kind)
         print(f"{name:32s} rc={manifest[name]['rc']} {manifest[name]['wall_s']:6.1f} s", flush=True)
     (args.out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     if args.compare is None:
