@@ -85,7 +85,7 @@ def simulated(duration: float) -> dict:
     src = open_source("sim:room-loop", duration=duration, timing="app")
     slam, wall, cpu = run(src)
     ref = src.reference()
-    vo = slam._front.trajectory()
+    vo = slam.front_end.trajectory()
     truth = src.metadata["camera_imu_offset_s"]
     out = {
         "session": f"sim:room-loop {duration:g} s, app stamps",
@@ -114,7 +114,7 @@ def stray() -> dict | None:
     src = open_source(folder)
     slam, wall, cpu = run(src)
     ref = src.reference()
-    icp = slam._front.trajectory()
+    icp = slam.front_end.trajectory()
     out = {
         "session": "iphone-stray-16s (ICP + IMU), vs ARKit",
         "ate_front_end_m": _ate(ref, icp),

@@ -123,8 +123,11 @@ class PoseGraphConfig(_Model):
 class KeyframeStoreConfig(_Model):
     """What the keyframe store (:mod:`iloco.keyframes`) keeps of each keyframe's pictures."""
 
-    #: Keep the pictures (on disk, for loop closure, relocalisation and the dense map).
-    keep_pictures: bool = True
+    #: Whose pictures go to disk (for loop closure, relocalisation and the dense map): the
+    #: front end's keyframes ("front_end": those with features, every 0.15-0.3 m or so),
+    #: every pose-graph keyframe ("all": also the smoother's own spacing, 10 Hz behind
+    #: depth ICP), or "none".
+    pictures: Literal["front_end", "all", "none"] = "front_end"
     #: Where: None for a temporary folder, removed when the run ends.
     pictures_folder: str | None = None
     #: PNG compression of the colour (0-9), on the writer thread.

@@ -43,7 +43,7 @@ def test_fused_beats_vision_alone(room_loop_app):
     ``bench/bench_fused.py`` (measured 1.8 cm against VO's 7.5, 0.24x)."""
     reader, slam, _ = room_loop_app
     ref = reader.reference()
-    vo = slam._front.trajectory()  # the same front end, vision only, at its send stamps
+    vo = slam.front_end.trajectory()  # the same front end, vision only, at its send stamps
     ate_vo = evaluate(ref, vo).as_dict()["ate"]["rmse"]
     final = slam.final_trajectory()
     online = slam.online_trajectory()

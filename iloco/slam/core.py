@@ -282,7 +282,8 @@ class Slam:
         est = rec.estimate
         measured_from = [] if est.ref_t is None else [est.ref_t, *(a.ref_t for a in est.anchors)]
         T_world_cam = T_world_from_dev @ self.T_dev_from_cam
-        self.keyframes.add(index, t, rec.stamp, T_world_cam, rec.frame, est.snapshot, measured_from)
+        frame = rec.frame if self.config.keyframes.pictures == "all" else None  # else snapshot's
+        self.keyframes.add(index, t, rec.stamp, T_world_cam, frame, est.snapshot, measured_from)
 
     def _keyframe_pose(self, index: int) -> FloatArray | None:
         """Keyframe ``index``'s optimised camera pose (None before the graph holds it)."""
@@ -399,6 +400,6 @@ class Slam:
 
 def _pictures(config: KeyframeStoreConfig) -> KeyframeImages | None:
     """Where the keyframe store puts the pictures (None: they are not kept)."""
-    if not config.keep_pictures:
+    if config.pictures == "none":
         return None
     return KeyframeImages(config.pictures_folder, png_level=config.png_level)

@@ -35,6 +35,9 @@ def test_one_record_per_pose_graph_keyframe_with_pictures_and_covisibility(ran):
     assert [kf.t for kf in store] == slam.keyframe_times()
     with_features = [kf for kf in store if kf.has_features]
     assert len(with_features) >= len(store) // 3  # the VO's own keyframes
+    # By default only the front end's keyframes keep their pictures (the smoother's own
+    # spacing adds keyframes between them whose pictures would be near copies).
+    assert all(kf.has_images == kf.has_features for kf in store)
     for kf in with_features[:5]:
         assert kf.descriptors.shape == (len(kf.keypoints), 32) and kf.K is not None
         back = store.frame(kf.index)  # from disk, to the bit
