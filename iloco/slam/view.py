@@ -8,22 +8,31 @@ around the camera the viewer shows, and no sink needs to know there is a front e
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
+from iloco.backend.pose_graph import PoseGraph
 from iloco.geometry import transform_points
+from iloco.keyframes import KeyframeStore
 from iloco.types import Trajectory
 from iloco.view import FloatArray, ViewCounts, as_pixels, thin_points
 
-if TYPE_CHECKING:
-    from iloco.slam.core import Slam
+
+class _Fused(Protocol):
+    """What the read model reads of the Slam (its public face)."""
+
+    world_frame: str
+    front_end: object | None
+    graph: PoseGraph
+    T_dev_from_cam: FloatArray
+    keyframes: KeyframeStore
 
 
 class SlamReadModel:
     """What sinks may read of a running :class:`~iloco.slam.Slam`."""
 
-    def __init__(self, slam: Slam) -> None:
+    def __init__(self, slam: _Fused) -> None:
         self._slam = slam
         #: ``T_world_from_fe`` of the latest frame (identity while warming up: the poses
         #: emitted then are the front end's own); None when no frame was placed yet.
