@@ -132,6 +132,8 @@ class KeyframeStoreConfig(_Model):
     pictures_folder: str | None = None
     #: PNG compression of the colour (0-9), on the writer thread.
     png_level: int = Field(1, ge=0, le=9)
+    #: Wider colour is kept shrunk to this width (0: as it came), like the VO's working picture.
+    max_width: int = Field(640, ge=0)
 
 
 class SourceConfig(_Model):

@@ -80,11 +80,17 @@ class KeyframeImages:
     :meth:`close` or when the store goes). A picture asked for before its write is done comes
     from the write queue, so a read never misses. ``png_level``: the colour's PNG compression
     (0-9: 1 costs a few ms a picture on the writer thread and halves a photo's size).
+    ``max_width``: wider colour is kept shrunk to this width (as the VO's working picture
+    is, and with intrinsics to match; 0: as it came): a phone's 1920x1440 picture would cost
+    9x the disk and the writer's time for detail no later part uses.
     """
 
-    def __init__(self, folder: str | Path | None = None, png_level: int = 1) -> None:
+    def __init__(
+        self, folder: str | Path | None = None, png_level: int = 1, max_width: int = 640
+    ) -> None:
         self._folder = None if folder is None else Path(folder)
         self.png_level = int(png_level)
+        self.max_width = int(max_width)
         self._pending: dict[int, RgbdFrame] = {}
         self._lock = threading.Lock()
         self._queue: queue.Queue[int | None] = queue.Queue()
@@ -163,13 +169,16 @@ class KeyframeImages:
                 self._queue.task_done()
 
     def _write(self, index: int, frame: RgbdFrame) -> None:
-        arrays: dict[str, np.ndarray] = {
-            "t": np.array(frame.t),
-            "intrinsics": _intrinsics(frame.intrinsics),
-        }
-        if frame.colour is not None:
+        colour, K = frame.colour, frame.intrinsics
+        if colour is not None and 0 < self.max_width < colour.shape[1]:
+            w = self.max_width
+            h = int(round(colour.shape[0] * w / colour.shape[1]))
+            colour = cv2.resize(colour, (w, h), interpolation=cv2.INTER_AREA)
+            K = K.scaled(w, h)
+        arrays: dict[str, np.ndarray] = {"t": np.array(frame.t), "intrinsics": _intrinsics(K)}
+        if colour is not None:
             level = [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
-            ok, png = cv2.imencode(".png", np.ascontiguousarray(frame.colour[:, :, ::-1]), level)
+            ok, png = cv2.imencode(".png", np.ascontiguousarray(colour[:, :, ::-1]), level)
             if not ok:
                 raise OSError("PNG encoding of the colour failed")
             arrays["colour_png"] = png.reshape(-1)

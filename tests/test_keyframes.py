@@ -58,6 +58,21 @@ def test_pictures_go_to_disk_and_come_back_exactly(tmp_path):
     assert (tmp_path / "kf").exists()  # a folder it was given is the caller's
 
 
+def test_a_phones_wide_colour_is_kept_at_the_working_width_with_its_intrinsics(tmp_path):
+    wide_K = Intrinsics(1400.0, 1400.0, 959.5, 719.5, 1920, 1440)
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.5, 4.0, (192, 256)).astype(np.float32)
+    wide = RgbdFrame(1.0, wide_K, rng.integers(0, 255, (1440, 1920, 3), np.uint8), depth)
+    images = KeyframeImages(tmp_path, max_width=640)
+    images.put(0, wide)
+    images.flush()
+    back = images.get(0)
+    assert back.colour.shape == (480, 640, 3) and back.intrinsics == wide_K.scaled(640, 480)
+    assert back.depth_intrinsics == wide.depth_intrinsics  # the same camera, either way
+    np.testing.assert_array_equal(back.depth, depth)
+    images.close()
+
+
 def test_a_temporary_folder_goes_when_the_store_closes():
     images = KeyframeImages()
     images.put(0, frame(0.0, 0))

@@ -402,4 +402,4 @@ def _pictures(config: KeyframeStoreConfig) -> KeyframeImages | None:
     """Where the keyframe store puts the pictures (None: they are not kept)."""
     if config.pictures == "none":
         return None
-    return KeyframeImages(config.pictures_folder, png_level=config.png_level)
+    return KeyframeImages(config.pictures_folder, config.png_level, config.max_width)
