@@ -99,7 +99,9 @@ class KeyframeImages:
         )
         self._thread.start()
         self.bytes_written = 0
-        self.failures = 0
+        #: Keyframes whose pictures could not be written (a full disk), with the reason:
+        #: dropped, so that memory stays bounded, and said so when asked for.
+        self.failed: dict[int, str] = {}
 
     @property
     def folder(self) -> Path:
@@ -120,11 +122,17 @@ class KeyframeImages:
         self._queue.put(index)
 
     def get(self, index: int) -> RgbdFrame:
-        """The keyframe's pictures (and time and intrinsics) as they came."""
+        """The keyframe's pictures (and time and intrinsics) as kept: as they came, the colour
+        shrunk to ``max_width``. KeyError when they could not be written."""
         with self._lock:
             frame = self._pending.get(index)
         if frame is not None:
-            return frame
+            colour, K = self._shrunk(frame)
+            return RgbdFrame(frame.t, K, colour, frame.depth, frame.confidence)
+        if index in self.failed:
+            raise KeyError(
+                f"keyframe {index}: its pictures could not be written: {self.failed[index]}"
+            )
         with np.load(self.path(index)) as data:
             k = data["intrinsics"]
             colour = None
@@ -160,21 +168,27 @@ class KeyframeImages:
                     frame = self._pending.get(index)
                 if frame is not None:
                     self._write(index, frame)
-                with self._lock:
-                    self._pending.pop(index, None)
-            except OSError as err:  # a full disk must not stop the SLAM: keep it in memory
-                self.failures += 1
-                log.warning("keyframe %s: pictures kept in memory, not written: %s", index, err)
+            except OSError as err:  # a full disk must not stop the SLAM, nor fill the memory
+                self.failed[index] = str(err)
+                log.warning("keyframe %s: its pictures could not be written: %s", index, err)
             finally:
+                if index is not None:
+                    with self._lock:
+                        self._pending.pop(index, None)
                 self._queue.task_done()
 
-    def _write(self, index: int, frame: RgbdFrame) -> None:
+    def _shrunk(self, frame: RgbdFrame) -> tuple[np.ndarray | None, Intrinsics]:
+        """The colour as kept (at most ``max_width`` wide) and its intrinsics."""
         colour, K = frame.colour, frame.intrinsics
         if colour is not None and 0 < self.max_width < colour.shape[1]:
             w = self.max_width
             h = int(round(colour.shape[0] * w / colour.shape[1]))
             colour = cv2.resize(colour, (w, h), interpolation=cv2.INTER_AREA)
             K = K.scaled(w, h)
+        return colour, K
+
+    def _write(self, index: int, frame: RgbdFrame) -> None:
+        colour, K = self._shrunk(frame)
         arrays: dict[str, np.ndarray] = {"t": np.array(frame.t), "intrinsics": _intrinsics(K)}
         if colour is not None:
             level = [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
@@ -287,6 +301,7 @@ class KeyframeStore:
             "keyframes": n,
             "memory_bytes": int(memory),
             "disk_bytes": int(disk),
+            "pictures_not_written": len(self.images.failed) if self.images is not None else 0,
             "memory_bytes_per_keyframe": memory / n if n else None,
             "disk_bytes_per_keyframe": disk / n if n else None,
         }

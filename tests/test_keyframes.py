@@ -65,11 +65,33 @@ def test_a_phones_wide_colour_is_kept_at_the_working_width_with_its_intrinsics(t
     wide = RgbdFrame(1.0, wide_K, rng.integers(0, 255, (1440, 1920, 3), np.uint8), depth)
     images = KeyframeImages(tmp_path, max_width=640)
     images.put(0, wide)
+    pending = images.get(0)  # before its write: as it will be kept
     images.flush()
     back = images.get(0)
+    assert pending.intrinsics == back.intrinsics
+    np.testing.assert_array_equal(pending.colour, back.colour)
     assert back.colour.shape == (480, 640, 3) and back.intrinsics == wide_K.scaled(640, 480)
     assert back.depth_intrinsics == wide.depth_intrinsics  # the same camera, either way
     np.testing.assert_array_equal(back.depth, depth)
+    images.close()
+
+
+def test_a_full_disk_loses_the_pictures_not_the_run_nor_the_memory(tmp_path, monkeypatch):
+    images = KeyframeImages(tmp_path)
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    images.put(0, frame(0.0, 0))
+    images.flush()
+    assert images._pending == {} and 0 in images.failed  # dropped: memory stays bounded
+    with pytest.raises(KeyError, match="No space left"):
+        images.get(0)
+    monkeypatch.undo()
+    images.put(1, frame(0.1, 1))  # the disk has room again: the next ones are kept
+    images.flush()
+    assert images.get(1).t == 0.1
     images.close()
 
 
