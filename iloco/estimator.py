@@ -13,7 +13,15 @@ from typing import Protocol, runtime_checkable
 
 from iloco.estimates import PoseEstimate
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
-from iloco.view import FIRST_CAMERA, FloatArray, SlamView, ViewCounts, as_pixels, thin_points
+from iloco.view import (
+    FIRST_CAMERA,
+    FloatArray,
+    LoopEvent,
+    SlamView,
+    ViewCounts,
+    as_pixels,
+    thin_points,
+)
 
 
 @runtime_checkable
@@ -88,6 +96,9 @@ class FrontEndView:
             return ViewCounts(keyframes=len(keyframes))
         counts = getattr(self._front, "counts", None)
         return ViewCounts(keyframes=int(counts.get("keyframes", 0)) if counts else 0)
+
+    def loop_events(self, since: int = 0) -> list[LoopEvent]:
+        return []  # a front end alone closes no loops
 
 
 class FrontEndEstimator:

@@ -31,6 +31,17 @@ class ViewCounts:
     loops: int = 0
 
 
+@dataclass(frozen=True)
+class LoopEvent:
+    """A loop closure the estimator accepted: between keyframes ``i`` and ``j`` (their
+    indices and capture times)."""
+
+    i: int
+    j: int
+    t_i: float
+    t_j: float
+
+
 @runtime_checkable
 class SlamView(Protocol):
     """The read model of a running estimator (see the module docstring)."""
@@ -57,6 +68,11 @@ class SlamView(Protocol):
         """Keyframes and loop closures so far."""
         ...
 
+    def loop_events(self, since: int = 0) -> list[LoopEvent]:
+        """The loop closures accepted so far, from the ``since``-th on (a sink that has shown
+        ``n`` asks for those from ``n``)."""
+        ...
+
 
 class NoView:
     """The read model of an estimator that offers nothing beyond its poses."""
@@ -74,6 +90,9 @@ class NoView:
 
     def counts(self) -> ViewCounts:
         return ViewCounts()
+
+    def loop_events(self, since: int = 0) -> list[LoopEvent]:
+        return []
 
 
 def thin_points(points: object, max_points: int) -> FloatArray:

@@ -46,6 +46,8 @@ class PoseGraph:
         self._pending_keys: set[int] = set()
         self._estimate: gtsam.Values | None = gtsam.Values()  # None: stale, fetch on demand
         self.num_loops = 0
+        #: The loop closures' keyframe pairs ``(i, j)``, in the order they came.
+        self.loops: list[tuple[int, int]] = []
 
     def __len__(self) -> int:
         return len(self._times)
@@ -85,6 +87,7 @@ class PoseGraph:
         """
         self._between(i, j, T_i_from_j, robust_noise(covariance, kernel, k))
         self.num_loops += 1
+        self.loops.append((int(i), int(j)))
 
     def _between(self, i: int, j: int, T: ArrayLike, noise: gtsam.noiseModel.Base) -> None:
         for key in (i, j):

@@ -16,7 +16,7 @@ from iloco.backend.pose_graph import PoseGraph
 from iloco.geometry import transform_points
 from iloco.keyframes import KeyframeStore
 from iloco.types import Trajectory
-from iloco.view import FloatArray, ViewCounts, as_pixels, thin_points
+from iloco.view import FloatArray, LoopEvent, ViewCounts, as_pixels, thin_points
 
 
 class _Fused(Protocol):
@@ -72,3 +72,10 @@ class SlamReadModel:
         return ViewCounts(
             keyframes=len(self._slam.keyframes), loops=int(self._slam.graph.num_loops)
         )
+
+    def loop_events(self, since: int = 0) -> list[LoopEvent]:
+        keyframes = self._slam.keyframes
+        return [
+            LoopEvent(i, j, keyframes[i].t, keyframes[j].t)
+            for i, j in self._slam.graph.loops[since:]
+        ]

@@ -415,7 +415,12 @@ class RerunSink:
         loops = loop_count(view)
         new_loop = loops > self._loops
         if new_loop:
-            rec.log("events", rr.TextLog(f"loop closure ({loops} in the graph)", level="INFO"))
+            pairs = ", ".join(
+                f"keyframes {e.i} ({e.t_i:.2f} s) and {e.j} ({e.t_j:.2f} s)"
+                for e in _read_loops(view, self._loops)
+            )
+            text = f"loop closure ({loops} in the graph){': ' + pairs if pairs else ''}"
+            rec.log("events", rr.TextLog(text, level="INFO"))
             self.counts["loops"] += loops - self._loops
             self._loops = loops
         if "loop" in update.info:
@@ -469,3 +474,11 @@ class RerunSink:
         if self.worker is not None:
             self.worker.close()
         self.rec.disconnect()
+
+
+def _read_loops(view: SlamView, since: int) -> list:
+    """The view's loop closures from the ``since``-th on; none when it cannot say."""
+    try:
+        return list(view.loop_events(since))
+    except Exception:  # the estimator's trouble is not the viewer's to raise
+        return []

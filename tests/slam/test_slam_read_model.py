@@ -79,3 +79,21 @@ def test_the_view_gives_optimised_keyframes_and_counts(ran):
     counts = slam.view.counts()
     assert counts.keyframes == len(slam.keyframes) and counts.loops == 0
     assert slam.view.world_frame == slam.world_frame and "gravity-removed" in slam.world_frame
+
+
+def test_a_loop_closure_shows_in_the_view_with_its_keyframes(simulated):
+    """Runs its own Slam (the loop moves the graph): a loop between the first keyframe and the
+    latest, as loop closing will add it, is a loop event with both keyframes' times."""
+    reader = SessionReader(simulated("room-loop", duration=10.0, timing="app"))
+    slam = Slam(metadata=reader.metadata)
+    for event in reader.events():
+        slam.process(event)
+    last = len(slam.keyframes) - 1
+    T = invert_pose(slam.graph.pose(0)) @ slam.graph.pose(last)
+    slam.add_loop(0, last, T, np.diag([1e-4] * 3 + [1e-3] * 3))
+    assert slam.view.counts().loops == 1
+    (event,) = slam.view.loop_events()
+    assert (event.i, event.j) == (0, last)
+    assert (event.t_i, event.t_j) == (slam.keyframes[0].t, slam.keyframes[last].t)
+    assert slam.view.loop_events(since=1) == []
+    slam.close()
