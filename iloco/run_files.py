@@ -49,9 +49,6 @@ class RunFiles:
     def __post_init__(self) -> None:
         object.__setattr__(self, "folder", Path(self.folder))
 
-    def __truediv__(self, name: str) -> Path:
-        return self.folder / name
-
     @property
     def trajectory(self) -> Path:
         return self.folder / TRAJECTORY

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from iloco.estimates import PoseEstimate
 from iloco.geometry import quat_from_rotation
 from iloco.types import Trajectory
-from iloco.view import FIRST_CAMERA, SlamView
+from iloco.view import FIRST_CAMERA, LoopEvent, SlamView
 
 log = logging.getLogger("iloco")
 
@@ -139,6 +139,12 @@ def loop_count(view: SlamView) -> int:
     """How many loop closures the estimator holds (0 without any)."""
     counts = _read(view, "counts")
     return int(counts.loops) if counts is not None else 0
+
+
+def loop_events(view: SlamView, since: int = 0) -> list[LoopEvent]:
+    """The loop closures from the ``since``-th on (none when the estimator cannot say)."""
+    events = _read(view, "loop_events", since)
+    return list(events) if events is not None else []
 
 
 def keyframe_count(view: SlamView) -> int | None:

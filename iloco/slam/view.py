@@ -13,10 +13,11 @@ from typing import Protocol
 import numpy as np
 
 from iloco.backend.pose_graph import PoseGraph
-from iloco.geometry import transform_points
+from iloco.estimator import FrontEndView
+from iloco.geometry import invert_pose, transform_points
 from iloco.keyframes import KeyframeStore
 from iloco.types import Trajectory
-from iloco.view import FloatArray, LoopEvent, ViewCounts, as_pixels, thin_points
+from iloco.view import FloatArray, LoopEvent, ViewCounts
 
 
 class _Fused(Protocol):
@@ -34,31 +35,42 @@ class SlamReadModel:
 
     def __init__(self, slam: _Fused) -> None:
         self._slam = slam
-        #: ``T_world_from_fe`` of the latest frame (identity while warming up: the poses
-        #: emitted then are the front end's own); None when no frame was placed yet.
-        self.T_world_from_front: FloatArray | None = None
+        self._front: FrontEndView | None = None
+        #: The latest frame's pose in the fused world and in the front end's (None while
+        #: warming up: the poses emitted then are the front end's own); unset before one.
+        self._placed: tuple[FloatArray, FloatArray | None] | None = None
 
     def frame_placed(self, T_world_cam: FloatArray, T_front_cam: FloatArray | None) -> None:
-        """HOOK (the Slam, per frame): where the fused world and the front end put it."""
-        if T_front_cam is None:
-            self.T_world_from_front = np.eye(4)
-        else:
-            self.T_world_from_front = T_world_cam @ np.linalg.inv(T_front_cam)
+        """HOOK (the Slam, per frame): where the fused world and the front end put it. Kept
+        as given: the alignment is worked out only when a sink asks for the map."""
+        self._placed = (T_world_cam, T_front_cam)
+
+    @property
+    def T_world_from_front(self) -> FloatArray | None:
+        """``T_world_from_fe`` of the latest frame (identity while warming up)."""
+        if self._placed is None:
+            return None
+        T_world_cam, T_front_cam = self._placed
+        return np.eye(4) if T_front_cam is None else T_world_cam @ invert_pose(T_front_cam)
+
+    def _front_view(self) -> FrontEndView | None:
+        """The front end's own read model (its map in its own world, its pixels)."""
+        if self._front is None and self._slam.front_end is not None:  # chosen at the 1st frame
+            self._front = FrontEndView(self._slam.front_end)
+        return self._front
 
     @property
     def world_frame(self) -> str:
         return self._slam.world_frame
 
     def map_points(self, max_points: int = 50_000) -> FloatArray | None:
-        front = self._slam.front_end
-        points = getattr(front, "map_points_world", None)
-        if points is None or self.T_world_from_front is None:
-            return None
-        pts = thin_points(points(), max_points)
-        return transform_points(self.T_world_from_front, pts)
+        front, T = self._front_view(), self.T_world_from_front
+        pts = None if front is None or T is None else front.map_points(max_points)
+        return None if pts is None else transform_points(T, pts)
 
     def inlier_pixels(self) -> FloatArray | None:
-        return as_pixels(getattr(self._slam.front_end, "last_inlier_pixels", None))
+        front = self._front_view()
+        return None if front is None else front.inlier_pixels()
 
     def optimised_keyframes(self) -> Trajectory | None:
         graph = self._slam.graph

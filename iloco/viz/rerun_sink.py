@@ -47,6 +47,7 @@ from iloco.publish.common import (
     inlier_pixels,
     jpeg,
     loop_count,
+    loop_events,
     map_points,
     optimised_keyframes,
     world_frame,
@@ -417,7 +418,7 @@ class RerunSink:
         if new_loop:
             pairs = ", ".join(
                 f"keyframes {e.i} ({e.t_i:.2f} s) and {e.j} ({e.t_j:.2f} s)"
-                for e in _read_loops(view, self._loops)
+                for e in loop_events(view, self._loops)
             )
             text = f"loop closure ({loops} in the graph){': ' + pairs if pairs else ''}"
             rec.log("events", rr.TextLog(text, level="INFO"))
@@ -474,11 +475,3 @@ class RerunSink:
         if self.worker is not None:
             self.worker.close()
         self.rec.disconnect()
-
-
-def _read_loops(view: SlamView, since: int) -> list:
-    """The view's loop closures from the ``since``-th on; none when it cannot say."""
-    try:
-        return list(view.loop_events(since))
-    except Exception:  # the estimator's trouble is not the viewer's to raise
-        return []
