@@ -94,10 +94,8 @@ class KeyframeImages:
         self._pending: dict[int, RgbdFrame] = {}
         self._lock = threading.Lock()
         self._queue: queue.Queue[int | None] = queue.Queue()
-        self._thread = threading.Thread(
-            target=self._write_loop, name="iloco-keyframe-images", daemon=True
-        )
-        self._thread.start()
+        self._thread: threading.Thread | None = None  # started by the first picture
+        self._made = False
         self.bytes_written = 0
         #: Keyframes whose pictures could not be written (a full disk), with the reason:
         #: dropped, so that memory stays bounded, and said so when asked for.
@@ -109,7 +107,9 @@ class KeyframeImages:
         if self._folder is None:
             self._folder = Path(tempfile.mkdtemp(prefix="iloco-keyframes-"))
             self._cleanup = weakref.finalize(self, shutil.rmtree, self._folder, True)
-        self._folder.mkdir(parents=True, exist_ok=True)
+        elif not self._made:
+            self._folder.mkdir(parents=True, exist_ok=True)
+        self._made = True
         return self._folder
 
     def path(self, index: int) -> Path:
@@ -119,6 +119,11 @@ class KeyframeImages:
         """Queue ``frame``'s pictures for writing (returns at once)."""
         with self._lock:
             self._pending[index] = frame
+        if self._thread is None:
+            self._thread = threading.Thread(
+                target=self._write_loop, name="iloco-keyframe-images", daemon=True
+            )
+            self._thread.start()
         self._queue.put(index)
 
     def get(self, index: int) -> RgbdFrame:
@@ -152,8 +157,9 @@ class KeyframeImages:
 
     def close(self) -> None:
         """Write what is queued, stop the writer, remove a temporary folder."""
-        self._queue.put(None)
-        self._thread.join()
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
         cleanup = getattr(self, "_cleanup", None)
         if cleanup is not None:
             cleanup()
