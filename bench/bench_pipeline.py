@@ -85,6 +85,7 @@ def run_once(
     span = float(final.timestamps[-1] - final.timestamps[0])
     stages = slam.timings()["stages_ms"]
     out = {
+        "cpu_ms_per_frame": cpu_by_stage(slam, mode, main, stats),
         "mode": mode,
         "frames_ahead": frames_ahead,
         "load_1min_before": load,
@@ -108,6 +109,28 @@ def run_once(
     }
     if ref is not None:
         out["ate_final_m"] = float(evaluate(ref, final).as_dict()["ate"]["rmse"])
+    return out
+
+
+def cpu_by_stage(slam: Slam, mode: str, main_cpu_s: float, stats: PrefetchStats) -> dict:
+    """CPU (ms) per colour frame, by stage and the thread (or process) it runs on."""
+    per_frame = slam.timings()["per_frame"]
+    n = max(slam.stats.frames, 1)
+    tracking = sum(r.get("front_end_cpu_ms", 0.0) for r in per_frame) / n
+    back_end = sum(r.get("back_end_cpu_ms", 0.0) for r in per_frame) / n
+    worker = slam.summary()["workers"]["pose_graph"]
+    out = {}
+    if mode == "prefetch+reader":
+        out["reading + decoding (reader thread)"] = 1e3 * stats.reader_cpu_s / n
+        out["preparing: ORB, depth look-up (prefetch thread)"] = 1e3 * stats.worker_cpu_s / n
+    elif mode == "prefetch":
+        out["reading + decoding + preparing (prefetch thread)"] = 1e3 * stats.worker_cpu_s / n
+    out["tracking (front end; ORB too when serial)"] = tracking
+    out["smoother + graph feed (main thread)"] = back_end
+    out["IMU samples, the rest (main thread; reading too when serial)"] = (
+        1e3 * main_cpu_s / n - tracking - back_end
+    )
+    out[f"pose graph ({worker['executor']} worker)"] = 1e3 * worker["compute_s"] / n
     return out
 
 
@@ -175,6 +198,19 @@ def main() -> None:
             ate,
         )
     Console().print(table)
+    stages = Table(title="CPU per colour frame (ms), by stage: the mean over the runs of each mode")
+    stages.add_column("stage")
+    labels = list(dict.fromkeys(m for m, _ in variants))
+    for label in labels:
+        stages.add_column(label, justify="right")
+    names = list(dict.fromkeys(k for r in runs for k in r["cpu_ms_per_frame"]))
+    for name in names:
+        cells = []
+        for label in labels:
+            vals = [r["cpu_ms_per_frame"].get(name) for r in runs if r["mode"] == label]
+            cells.append("-" if None in vals else f"{np.mean(vals):.2f}")
+        stages.add_row(name, *cells)
+    Console().print(stages)
     print(f"same trajectory in every run: {same}")
     args.out.mkdir(parents=True, exist_ok=True)
     for r in runs:

@@ -120,6 +120,21 @@ class PoseGraphConfig(_Model):
     optimise_every: int = Field(10, ge=1)
 
 
+class WorkersConfig(_Model):
+    """The back-end work beside tracking (:mod:`iloco.slam.workers`)."""
+
+    #: Where the global pose graph runs: "process" (beside tracking: GTSAM's calls hold the
+    #: GIL, so a thread would only take turns with it), "thread" or "inline" (the serial order).
+    pose_graph: Literal["process", "thread", "inline"] = "process"
+    #: When a worker's result is applied: "deterministic" (``delay_keyframes`` keyframes after
+    #: the one it was asked for, waited for there: the same output run after run), "asap" (as
+    #: soon as it is in; later than ``deadline_s`` is counted late), "auto": asap for a live
+    #: session, deterministic otherwise.
+    apply: Literal["auto", "deterministic", "asap"] = "auto"
+    delay_keyframes: int = Field(2, ge=0)
+    deadline_s: float = Field(1.0, gt=0)
+
+
 class KeyframeStoreConfig(_Model):
     """What the keyframe store (:mod:`iloco.keyframes`) keeps of each keyframe's pictures."""
 
@@ -164,6 +179,7 @@ class SlamConfig(_Model):
     smoother: SmootherConfig = SmootherConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
     keyframes: KeyframeStoreConfig = KeyframeStoreConfig()
+    workers: WorkersConfig = WorkersConfig()
     #: The RGB-D visual odometry (``mode: vo``, and the fused mode's front end with colour).
     vo: RgbdVoConfig = Field(default_factory=RgbdVoConfig)
     #: Depth ICP odometry (``mode: icp``, and the fused mode's front end without colour).

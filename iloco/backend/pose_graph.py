@@ -135,6 +135,10 @@ class PoseGraph:
             return self._isam.calculateEstimatePose3(_key(key)).matrix()
         return self._initial[int(key)].matrix()
 
+    def optimised_keys(self) -> set[int]:
+        """The keyframes iSAM2 holds (the others are their initial guesses still)."""
+        return set(self._in_isam)
+
     def marginal_covariance(self, key: int) -> FloatArray:
         """The 6x6 marginal of keyframe ``key``'s pose, ``(omega, v)``."""
         return self._isam.marginalCovariance(_key(key))
@@ -155,3 +159,27 @@ class PoseGraph:
         )
         times = np.array([self._times[k] for k in keys])
         return Trajectory(times, poses, {"kind": "pose graph", "body": "device (IMU)"})
+
+
+class PoseGraphTenant:
+    """The pose graph as a back-end worker runs it (:mod:`iloco.workers`): requests in,
+    solutions out (:class:`iloco.slam.graph_worker.PoseGraphOnWorker` is its caller's side)."""
+
+    def __init__(self, prior_sigmas: tuple[float, float] = (1e-4, 1e-4)) -> None:
+        self.graph = PoseGraph(prior_sigmas)
+
+    def handle(self, method: str, args: tuple) -> tuple[list[int], FloatArray] | None:
+        if method == "optimise":
+            self.graph.optimise(*args)
+            return self.solution()
+        if method not in ("add_keyframe", "add_odometry", "add_loop"):
+            raise ValueError(f"the pose graph has no request {method!r}")
+        getattr(self.graph, method)(*args)
+        return None
+
+    def solution(self) -> tuple[list[int], FloatArray]:
+        """The keyframes iSAM2 holds and their optimised poses (as :meth:`PoseGraph.pose`
+        reads them)."""
+        keys = sorted(self.graph.optimised_keys())
+        poses = np.array([self.graph.pose(k) for k in keys]).reshape(-1, 4, 4)
+        return keys, poses

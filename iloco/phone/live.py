@@ -93,7 +93,8 @@ class LiveSession:
         if max_frames < 1 or maxsize < 1:
             raise ValueError("maxsize and max_frames must be >= 1")
         self.name = name
-        self._metadata = dict(metadata)
+        # "live": the SLAM applies its workers' results as soon as they are in (iloco.slam.workers).
+        self._metadata = {**metadata, "live": True}
         self._reorderer = Reorderer(window)
         self.maxsize = maxsize
         self.max_frames = max_frames

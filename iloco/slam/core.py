@@ -45,15 +45,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.backend.imu_params import imu_params_for
-from iloco.backend.pose_graph import PoseGraph
+from iloco.backend.pose_graph import PoseGraphTenant
 from iloco.backend.smoother import VisualInertialSmoother
-from iloco.config import KeyframeStoreConfig, SlamConfig, for_source
+from iloco.config import KeyframeStoreConfig, SlamConfig, WorkersConfig, for_source
 from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose
 from iloco.keyframes import KeyframeImages, KeyframeStore
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
 from iloco.odometry.factory import make_odometry
 from iloco.run_files import RunFiles, write_json
 from iloco.slam.graph_feed import GraphFeed
+from iloco.slam.graph_worker import PoseGraphOnWorker
 from iloco.slam.gyro_hint import GyroHint
 from iloco.slam.keyframe_fusion import KeyframeFusion
 from iloco.slam.outputs import FrameLog, trajectory_meta, world_frame
@@ -64,6 +65,7 @@ from iloco.slam.timing import FrameTiming
 from iloco.slam.view import SlamReadModel
 from iloco.trajectory_io import write_tum
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
+from iloco.workers import BackEndWorker
 
 FloatArray = NDArray[np.float64]
 
@@ -121,7 +123,8 @@ class Slam:
         self.stats = Stats()
         self.log = FrameLog()
         self.init_info: dict = {}
-        self.graph = PoseGraph()
+        #: The global pose graph, on a worker beside tracking (:mod:`iloco.slam.graph_worker`).
+        self.graph = PoseGraphOnWorker(_pose_graph_worker(cfg.workers, self.metadata))
         #: Every pose-graph keyframe of the session (:mod:`iloco.keyframes`).
         self.keyframes = KeyframeStore(self._keyframe_pose, _pictures(cfg.keyframes))
         #: What sinks may read (:class:`iloco.view.SlamView`).
@@ -157,16 +160,18 @@ class Slam:
         if not isinstance(event, RgbdFrame):
             return None
         self.stats.frames += 1
+        self.graph.poll()
         clock = {"t": event.t}
         capture = self.timing.capture(event.t)  # once per frame: the clock learns from it
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         front = self._front_end(event)
         hint = self._rotation_hint(capture) if self.hint.taken_by(front) else None
         est = front.process(event) if hint is None else front.process(event, rotation_hint=hint)
-        clock["front_end_ms"] = 1e3 * (time.perf_counter() - start)
+        t_back, cpu_back = time.perf_counter(), time.thread_time()
+        clock["front_end_ms"] = 1e3 * (t_back - start)
+        clock["front_end_cpu_ms"] = 1e3 * (cpu_back - cpu_start)
         out = None
         if est is not None:
-            t_back = time.perf_counter()
             self.timing.add_frame(capture, est.T_world_from_cam, est.state in TRACKED)
             if not self.fusing:
                 # The warm-up does not hold its images (seconds of colour): its replayed
@@ -179,6 +184,7 @@ class Slam:
             fused = out.info.get("phase") == "fused"
             self.view.frame_placed(out.T_world_from_cam, est.T_world_from_cam if fused else None)
             clock["back_end_ms"] = 1e3 * (time.perf_counter() - t_back)
+            clock["back_end_cpu_ms"] = 1e3 * (time.thread_time() - cpu_back)
         clock["total_ms"] = 1e3 * (time.perf_counter() - start)
         self.stats.per_frame.append(clock)
         return out
@@ -279,6 +285,7 @@ class Slam:
         the images ``rec.frame`` (None for those replayed from the warm-up) and the device
         pose ``T_world_from_dev`` (the smoother's, as the keyframe is new)."""
         self.graph.add_keyframe(index, t, T_world_from_dev)
+        self.graph.keyframe_made(index)
         est = rec.estimate
         measured_from = [] if est.ref_t is None else [est.ref_t, *(a.ref_t for a in est.anchors)]
         T_world_cam = T_world_from_dev @ self.T_dev_from_cam
@@ -346,6 +353,7 @@ class Slam:
         if self.fusing:
             self.feed.flush(final=True)
             self.graph.optimise()
+        self.graph.sync()
         self._finished = True
 
     def final_trajectory(self) -> Trajectory:
@@ -365,6 +373,7 @@ class Slam:
             "world_frame": self.world_frame,
             **self.stats.counts(),
             "pose_graph_loops": self.graph.num_loops,
+            "workers": {"pose_graph": self.graph.worker.stats.as_dict()},
         }
 
     def timings(self) -> dict:
@@ -394,8 +403,29 @@ class Slam:
         write_json(files.timings, self.timings(), indent=1)
 
     def close(self) -> None:
-        """Release the keyframe store's writer (and its temporary pictures)."""
+        """Stop the workers; release the keyframe store's writer (and its temporary
+        pictures)."""
+        self.graph.close()
         self.keyframes.close()
+
+
+def applied(config: WorkersConfig, metadata: dict) -> str:
+    """When workers' results are applied: as configured, or ("auto") as soon as they are in
+    for a live session and at a fixed keyframe otherwise (deterministic)."""
+    if config.apply != "auto":
+        return config.apply
+    return "asap" if metadata.get("live") else "deterministic"
+
+
+def _pose_graph_worker(config: WorkersConfig, metadata: dict) -> BackEndWorker:
+    return BackEndWorker(
+        "pose-graph",
+        PoseGraphTenant,
+        executor=config.pose_graph,
+        apply=applied(config, metadata),
+        delay=config.delay_keyframes,
+        deadline_s=config.deadline_s,
+    )
 
 
 def _pictures(config: KeyframeStoreConfig) -> KeyframeImages | None:
