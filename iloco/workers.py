@@ -253,8 +253,9 @@ class _ChildProcess:
             self.proc.kill()
             self.proc.wait(timeout)
         self._sender.join(timeout)
-        self._reader.join(timeout)
-        self._from_child.close()
+        self._reader.join(timeout)  # the child is gone: its pipe has ended
+        if not self._reader.is_alive():
+            self._from_child.close()
 
 
 class BackEndWorker:
@@ -466,6 +467,8 @@ class BackEndWorker:
             thread.join(_CLOSE_TIMEOUT_S if not terminate else 0.0)
 
     def __del__(self) -> None:  # a Slam never closed must not leave a process behind
+        if sys.is_finalizing():
+            return  # the child ends by itself when this process's end of its pipe closes
         try:
             self.close()
         except Exception:

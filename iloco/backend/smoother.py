@@ -19,7 +19,6 @@ covariance with the adjoint of ``T_dev_from_cam`` (GTSAM's right perturbations, 
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,7 +28,8 @@ from gtsam.symbol_shorthand import B, V, X
 from numpy.typing import ArrayLike, NDArray
 
 from iloco.backend.imu_params import ImuParams
-from iloco.geometry import so3_left_jacobian
+from iloco.backend.live import strapdown_step
+from iloco.geometry import GRAVITY_WORLD, make_pose, so3_left_jacobian
 from iloco.types import ImuSample
 
 FloatArray = NDArray[np.float64]
@@ -133,6 +133,7 @@ class VisualInertialSmoother:
         self.initial_from_relative = bool(initial_from_relative)
         self._sigma_bias_gyro = np.zeros(3)
         self._pim_params = params.preintegration(self.gravity_removed)
+        self._gravity = np.zeros(3) if self.gravity_removed else GRAVITY_WORLD
         isam = gtsam.ISAM2Params()
         isam.setRelinearizeThreshold(0.01)
         isam.relinearizeSkip = 1
@@ -372,14 +373,28 @@ class VisualInertialSmoother:
         """
         if self._latest is None or self._pim is None or self._cursor is None:
             raise RuntimeError("the smoother is not initialised")
-        pim = self._pim
+        latest = self._latest
+        if self._pim.deltaTij() > 0.0:
+            nav = self._pim.predict(self._nav(latest), self._bias(latest))
+            T, v = nav.pose().matrix(), np.asarray(nav.velocity(), dtype=float)
+        else:
+            T, v = latest.T_world_from_dev.copy(), latest.v_world.copy()
         if t is not None and self._pending is not None and t > self._cursor:
-            pim = copy.copy(self._pim)
-            self._integrate(pim, self._pending, t - self._cursor)
-        if pim.deltaTij() <= 0.0:
-            return self._latest.T_world_from_dev.copy(), self._latest.v_world.copy()
-        nav = pim.predict(self._nav(self._latest), self._bias(self._latest))
-        return nav.pose().matrix(), np.asarray(nav.velocity(), dtype=float)
+            # The open sample's part up to t, stepped here: integrating it into a copy of the
+            # preintegration cost a pickle round trip (0.18 ms, the back end's largest cost
+            # per frame); the step is the same model (the force through J(w dt)).
+            s = self._pending
+            R, p, v = strapdown_step(
+                T[:3, :3],
+                T[:3, 3],
+                v,
+                s.gyro - latest.bias_gyro,
+                s.accel - latest.bias_accel,
+                t - self._cursor,
+                self._gravity,
+            )
+            T = make_pose(R, p)
+        return T, v
 
     def relative(self, i: int, j: int) -> tuple[FloatArray, FloatArray]:
         """(``T_i_from_j``, 6x6 covariance) between two keyframes in the window, devices' frames.
