@@ -39,8 +39,9 @@ def _open(source: str, duration: float):
 
 
 #: How the events reach the tracker: in turn on one thread; read and prepared on a worker
-#: thread; read on one worker and prepared on another.
-MODES = ("serial", "prefetch", "prefetch+reader")
+#: thread; read on one worker and prepared on another; read on one and prepared on a pool of
+#: two (``iloco run``'s).
+MODES = ("serial", "prefetch", "prefetch+reader", "prefetch+reader+2")
 
 
 def run_once(
@@ -65,7 +66,8 @@ def run_once(
             events,
             slam.prepare,
             stats=stats,
-            separate_reader=mode == "prefetch+reader",
+            separate_reader=mode.startswith("prefetch+reader"),
+            preparers=2 if mode == "prefetch+reader+2" else 1,
             **ahead,
         )
     t0 = None
@@ -120,9 +122,9 @@ def cpu_by_stage(slam: Slam, mode: str, main_cpu_s: float, stats: PrefetchStats)
     back_end = sum(r.get("back_end_cpu_ms", 0.0) for r in per_frame) / n
     worker = slam.summary()["workers"]["pose_graph"]
     out = {}
-    if mode == "prefetch+reader":
+    if mode.startswith("prefetch+reader"):
         out["reading + decoding (reader thread)"] = 1e3 * stats.reader_cpu_s / n
-        out["preparing: ORB, depth look-up (prefetch thread)"] = 1e3 * stats.worker_cpu_s / n
+        out["preparing: ORB, depth look-up (prefetch threads)"] = 1e3 * stats.worker_cpu_s / n
     elif mode == "prefetch":
         out["reading + decoding + preparing (prefetch thread)"] = 1e3 * stats.worker_cpu_s / n
     out["tracking (front end; ORB too when serial)"] = tracking

@@ -313,7 +313,14 @@ class BackEndWorker:
             )
             self._thread.start()
         else:
-            self._process = _ChildProcess(self.name, make_tenant)
+            try:
+                self._process = _ChildProcess(self.name, make_tenant)
+            except OSError as err:  # e.g. an embedded interpreter with no executable
+                msg = f"worker {self.name}: no process could start ({err}); it runs inline"
+                log.error(msg)
+                self.stats.failures.append(msg)
+                self._tenant = make_tenant()
+                return
             self._requests, self._results = self._process.requests, self._process.results
 
     @property

@@ -38,6 +38,7 @@ cannot know gravity.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -132,6 +133,7 @@ class RgbdOdometry:
     ) -> None:
         self.config = config or RgbdVoConfig()
         self._extractor = OrbExtractor(self.config.orb)
+        self._local = threading.local()  # the preparing threads' own extractors
         if isinstance(fallback, str):
             if fallback != "auto":
                 raise ValueError("fallback must be a callable, an Odometry, 'auto' or None")
@@ -225,11 +227,16 @@ class RgbdOdometry:
         :meth:`process` ahead, on a worker thread while the frame before is tracked.
 
         The preparation (ORB, depth at the features) depends on the frame and the
-        configuration only, so the estimates are the same with or without it. One thread
-        at a time may call it.
+        configuration only, so the estimates are the same with or without it. Several
+        threads may call it at once: each has an ORB extractor of its own (OpenCV's
+        detectors and CLAHE keep buffers).
         """
+        extractor = getattr(self._local, "extractor", None)
+        if extractor is None:
+            extractor = self._local.extractor = OrbExtractor(self.config.orb)
         timings: dict[str, float] = {}
-        self._prepared.put(frame, (self._prepare(frame, timings), timings))
+        prepared = prepare_frame(frame, self.config, extractor, timings)
+        self._prepared.put(frame, (prepared, timings))
 
     def _prepare(self, frame: RgbdFrame, timings: dict[str, float] | None = None) -> PreparedFrame:
         timings = self.timings if timings is None else timings

@@ -18,6 +18,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -26,6 +27,27 @@ from iloco.types import Event, RgbdFrame
 T = TypeVar("T")
 
 _DONE = object()
+
+
+class _Preparing:
+    """A frame handed on while a pool thread prepares it."""
+
+    def __init__(self, frame: RgbdFrame, future: Future) -> None:
+        self.frame = frame
+        self.future = future
+
+
+def _timed(prepare: Callable[[RgbdFrame], object], stats: PrefetchStats) -> Callable:
+    """``prepare`` with its thread's CPU time added to ``stats.worker_cpu_s``."""
+    lock = threading.Lock()
+
+    def timed(frame: RgbdFrame) -> None:
+        c0 = time.thread_time()
+        prepare(frame)
+        with lock:
+            stats.worker_cpu_s += time.thread_time() - c0
+
+    return timed
 
 
 class _Failure:
@@ -40,6 +62,7 @@ def prefetched(
     max_events: int = 512,
     stats: PrefetchStats | None = None,
     separate_reader: bool = False,
+    preparers: int = 1,
 ) -> Iterator[Event]:
     """``events`` in their order, read on a worker thread, each frame passed to ``prepare``
     there before it is handed on.
@@ -50,14 +73,22 @@ def prefetched(
     stops the worker. ``stats`` is filled in as it goes (which side waited for which).
     ``separate_reader``: read (and decode) on a thread of its own, ahead of the one that
     prepares: three threads share the work, so that two cores stay busy even when reading
-    plus preparing takes longer than tracking.
+    plus preparing takes longer than tracking. ``preparers``: frames prepared on a pool of
+    this many threads, each frame on one (``prepare`` must then be safe to call from several
+    threads at once), handed on in order: when preparing a frame takes longer than tracking
+    it, two preparers keep the tracker fed.
     """
     stats = stats if stats is not None else PrefetchStats()
     reader_stats = PrefetchStats()
     if separate_reader:
         events = prefetched(events, None, frames_ahead, max_events, reader_stats)
-    if frames_ahead < 1:
-        raise ValueError("frames_ahead must be at least 1")
+    if frames_ahead < 1 or preparers < 1:
+        raise ValueError("frames_ahead and preparers must be at least 1")
+    pool = None
+    if preparers > 1 and prepare is not None:
+        pool = ThreadPoolExecutor(preparers, thread_name_prefix="iloco-prepare")
+        prepare = _timed(prepare, stats)
+        frames_ahead = max(frames_ahead, preparers + 1)
     out: queue.Queue = queue.Queue(maxsize=max_events)
     slots = threading.Semaphore(frames_ahead)
     stop = threading.Event()
@@ -81,9 +112,13 @@ def prefetched(
                         if stop.is_set():
                             return
                     stats.worker_wait_s += time.perf_counter() - w0
+                    stats.frames += 1
+                    if pool is not None:
+                        if not put(_Preparing(event, pool.submit(prepare, event))):
+                            return
+                        continue
                     if prepare is not None:
                         prepare(event)
-                    stats.frames += 1
                 if not put(event):
                     return
             put(_DONE)
@@ -106,12 +141,19 @@ def prefetched(
                 return
             if isinstance(item, _Failure):
                 raise item.error
+            if isinstance(item, _Preparing):
+                w0 = time.perf_counter()
+                item.future.result()  # its error, if any, raised here
+                stats.consumer_wait_s += time.perf_counter() - w0
+                item = item.frame
             if isinstance(item, RgbdFrame):
                 slots.release()
             yield item  # type: ignore[misc]
     finally:
         stop.set()
         worker.join(timeout=5.0)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         stats.reader_cpu_s = reader_stats.worker_cpu_s
 
 
@@ -145,12 +187,14 @@ class PreparedFrames(Generic[T]):
                 self._items.popleft()
 
     def take(self, frame: RgbdFrame) -> T | None:
-        """The value prepared for ``frame`` (dropping those of frames before it), or None."""
+        """The value prepared for ``frame`` (dropping those of frames before it in time:
+        with several preparers they may come in out of order), or None."""
         with self._lock:
             for i, (f, value) in enumerate(self._items):
                 if f is frame:
-                    for _ in range(i + 1):
-                        self._items.popleft()
+                    del self._items[i]
+                    kept = [(g, v) for g, v in self._items if g.t >= frame.t]
+                    self._items = deque(kept)
                     return value
         return None
 

@@ -38,6 +38,7 @@ the pose graph's correction and stamped with the final offset.
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -113,6 +114,7 @@ class Slam:
         self.metadata = dict(metadata or {})
         self.config = cfg = for_source(config or SlamConfig(), self.metadata)
         self._front = front_end
+        self._front_lock = threading.Lock()
         self.T_dev_from_cam = dev_from_cam(self.metadata)
         self._T_cam_from_dev = invert_pose(self.T_dev_from_cam)
         self.imu_params = imu_params_for(cfg.smoother.imu, self.metadata)
@@ -214,7 +216,9 @@ class Slam:
     # --- the warm-up and the start -------------------------------------------------------
     def _front_end(self, frame: RgbdFrame) -> Odometry:
         if self._front is None:
-            self._front = make_odometry(front_end_kind(self.config, frame), self.config)
+            with self._front_lock:  # preparing threads may ask for it first, and at once
+                if self._front is None:
+                    self._front = make_odometry(front_end_kind(self.config, frame), self.config)
         return self._front
 
     def _warm_up(self, rec: FrameRecord, clock: dict) -> PoseEstimate:

@@ -31,9 +31,11 @@ def _events(n_frames: int) -> list:
     return out
 
 
-@pytest.mark.parametrize("separate_reader", [False, True])
+@pytest.mark.parametrize(
+    "separate_reader, preparers", [(False, 1), (True, 1), (True, 2)], ids=["1", "reader", "pool"]
+)
 def test_events_in_order_each_frame_prepared_on_the_worker_before_it_is_handed_on(
-    separate_reader,
+    separate_reader, preparers
 ):
     events = _events(20)
     prepared: list[tuple[float, str]] = []
@@ -44,17 +46,27 @@ def test_events_in_order_each_frame_prepared_on_the_worker_before_it_is_handed_o
     stats = PrefetchStats()
     out = []
     source = prefetched(
-        iter(events), prepare, frames_ahead=2, stats=stats, separate_reader=separate_reader
+        iter(events),
+        prepare,
+        frames_ahead=2,
+        stats=stats,
+        separate_reader=separate_reader,
+        preparers=preparers,
     )
+    ahead = 2 if preparers == 1 else preparers + 1
     for event in source:
         if isinstance(event, RgbdFrame):
-            assert prepared[-1][0] >= event.t  # prepared before it came out
-            # never more than two frames prepared ahead of the one handed on
-            assert sum(t > event.t for t, _ in prepared) <= 2
+            assert event.t in {t for t, _ in prepared}  # prepared before it came out
+            # never more than ``ahead`` frames prepared ahead of the one handed on
+            assert sum(t > event.t for t, _ in prepared) <= ahead
         out.append(event)
     assert [id(e) for e in out] == [id(e) for e in events]
-    assert [t for t, _ in prepared] == [e.t for e in events if isinstance(e, RgbdFrame)]
-    assert {name for _, name in prepared} == {"iloco-prefetch"}
+    assert sorted(t for t, _ in prepared) == [e.t for e in events if isinstance(e, RgbdFrame)]
+    names = {name for _, name in prepared}
+    if preparers == 1:
+        assert names == {"iloco-prefetch"}
+    else:
+        assert names <= {f"iloco-prepare_{i}" for i in range(preparers)}
     assert stats.frames == 20
 
 
@@ -86,23 +98,44 @@ def test_prepared_frames_are_taken_once_by_identity_and_stay_bounded():
     for i, f in enumerate(frames):
         cache.put(f, i)
     assert len(cache) == 4 and cache.take(frames[-1]) == len(frames) - 1
+    # Two preparers may finish out of order: a later frame put first is kept.
+    cache.put(frames[1], 1)
+    cache.put(frames[0], 0)
+    assert cache.take(frames[0]) == 0 and cache.take(frames[1]) == 1
 
 
-def _run(front, events, prefetch: bool):
-    source = prefetched(events, front.prepare, separate_reader=True) if prefetch else events
+def test_an_error_in_a_pool_preparer_is_raised_at_its_frame():
+    events = _events(6)
+
+    def prepare(frame):
+        if frame.t > 3:
+            raise ValueError("bad frame")
+
+    seen = []
+    with pytest.raises(ValueError, match="bad frame"):
+        for event in prefetched(iter(events), prepare, preparers=2):
+            seen.append(event)
+    assert [e.t for e in seen if isinstance(e, RgbdFrame)] == [0.9, 1.9, 2.9]
+
+
+def _run(front, events, preparers: int):
+    if not preparers:
+        return [front.process(e) for e in events]
+    source = prefetched(events, front.prepare, separate_reader=True, preparers=preparers)
     return [front.process(e) for e in source]
 
 
 @pytest.mark.parametrize("mode", ["fused", "vo", "icp"])
 def test_prefetched_run_gives_the_same_estimates(simulated, mode):
-    """Each front end with and without the worker: the very same poses (bit for bit)."""
+    """Each front end serial, with a worker and with a pool of two preparers: the very same
+    poses (bit for bit)."""
     from iloco.run import make_front_end
 
     reader = SessionReader(simulated("room-loop", **SESSION))
     runs = []
-    for prefetch in (False, True):
+    for preparers in (0, 1, 2):
         front = make_front_end(mode, reader.metadata)
-        estimates = _run(front, reader.events(), prefetch)
+        estimates = _run(front, reader.events(), preparers)
         if mode == "fused":
             front.finish()
             traj = front.final_trajectory()
@@ -112,10 +145,11 @@ def test_prefetched_run_gives_the_same_estimates(simulated, mode):
             poses = np.array([e.T_world_from_cam for e in kept])
             times = np.array([e.t for e in kept])
         runs.append((times, poses))
-    (t0, p0), (t1, p1) = runs
+    (t0, p0), *others = runs
     assert len(t0) > 20
-    np.testing.assert_array_equal(t0, t1)
-    np.testing.assert_array_equal(p0, p1)
+    for t1, p1 in others:
+        np.testing.assert_array_equal(t0, t1)
+        np.testing.assert_array_equal(p0, p1)
 
 
 def test_reader_topics_and_reference_without_a_second_pass(simulated):
