@@ -37,6 +37,9 @@ class Estimator(Protocol):
         """Consume one event; an estimate when it made one."""
         ...
 
+    #: Whether :meth:`prepare` may run on several threads at once (a pool of preparers).
+    parallel_prepare: bool
+
     def prepare(self, frame: RgbdFrame) -> None:
         """Make ``frame`` ready ahead on a worker thread (may do nothing)."""
         ...
@@ -109,6 +112,7 @@ class FrontEndEstimator:
         self.mode: str = front.mode
         self.view: SlamView = FrontEndView(front)
         self._prepare = getattr(front, "prepare", None)
+        self.parallel_prepare = bool(getattr(front, "parallel_prepare", False))
         self._step_type = ImuSample if self.mode == "imu" else RgbdFrame
 
     def process(self, event: Event) -> PoseEstimate | None:

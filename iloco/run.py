@@ -241,8 +241,9 @@ def run_source(
     ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
     ``config``: the fused mode's :class:`iloco.config.SlamConfig`; ``sinks`` watch every step
     (viewers, publishers). Offline, nothing is dropped: every event is processed in turn.
-    ``prefetch``: read the source and prepare each frame (decoding, ORB) on a worker thread
-    ahead of the tracker (:func:`iloco.pipeline.prefetched`): the same estimates, on two cores.
+    ``prefetch``: read the source (and decode it) on a worker thread and prepare each frame
+    (ORB) on others ahead of the tracker (:func:`iloco.pipeline.prefetched`): the same
+    estimates, on two cores.
     """
     config = configured(config, mode, source.metadata)
     if config.source.spec is None:
@@ -258,8 +259,16 @@ def run_source(
     return loop.finish(out_dir, source.name, source.metadata, reference)
 
 
+#: Threads that prepare frames ahead, where the front end allows several: two kept the
+#: tracker fed on two cores (``bench/bench_pipeline.py``: it waited 9 s of a 60 s session
+#: for one, 3 s for two); more only take turns for the GIL.
+PREPARERS = 2
+
+
 def _events(source: Source, estimator: Estimator, prefetch: bool) -> Iterator[Event]:
-    """The source's events, read and prepared ahead on a worker thread when asked for."""
+    """The source's events, read on a worker thread and prepared ahead on others, when
+    asked for."""
     if not prefetch:
         return iter(source.events())
-    return prefetched(source.events(), estimator.prepare, separate_reader=True)
+    preparers = PREPARERS if getattr(estimator, "parallel_prepare", False) else 1
+    return prefetched(source.events(), estimator.prepare, separate_reader=True, preparers=preparers)

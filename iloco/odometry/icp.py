@@ -524,6 +524,9 @@ class DepthIcpOdometry:
         #: Depth pyramids built ahead by :meth:`prepare` (a worker thread).
         self._prepared: PreparedFrames[DepthPyramid] = PreparedFrames()
 
+    #: :meth:`prepare` may run on several threads at once (it builds a pyramid, no state).
+    parallel_prepare = True
+
     def prepare(self, frame: RgbdFrame) -> None:
         """HOOK (prefetch, :func:`iloco.pipeline.prefetched`): build ``frame``'s depth pyramid
         ahead, on a worker thread while the frame before is aligned (it depends on the frame

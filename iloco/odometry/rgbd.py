@@ -221,6 +221,8 @@ class RgbdOdometry:
         return self._fallback is not None or self._fallback_odometry is not None
 
     # -- preparation ----------------------------------------------------------------------
+    #: :meth:`prepare` may run on several threads at once.
+    parallel_prepare = True
 
     def prepare(self, frame: RgbdFrame) -> None:
         """HOOK (prefetch, :func:`iloco.pipeline.prefetched`): make ``frame`` ready for

@@ -198,6 +198,14 @@ class Slam:
         if prepare is not None:
             prepare(frame)
 
+    @property
+    def parallel_prepare(self) -> bool:
+        """Whether :meth:`prepare` may run on several threads at once: the front end's say
+        (those the Slam makes itself may)."""
+        if self._front is None:
+            return True
+        return bool(getattr(self._front, "parallel_prepare", False))
+
     def trajectory(self) -> Trajectory:
         """The final (pose-graph) camera trajectory."""
         return self.final_trajectory()
