@@ -71,6 +71,10 @@ def test_live_slam_over_loopback_matches_the_offline_run(simulated, tmp_path):
     late = live["dropped_out_of_order"]
     assert summary["events"]["frames"] + live["frames_dropped"] + late == sent.frames
     assert summary["fused"]["keyframes"] > 0 and summary["fused"]["init"]  # it fused live
+    # Live, the pose graph's solutions were applied as soon as they came (and counted).
+    graph_worker = summary["fused"]["workers"]["pose_graph"]
+    assert graph_worker["apply"] == "asap" and graph_worker["executor"] == "process"
+    assert graph_worker["results"] >= 1 and graph_worker["late"] <= graph_worker["results"]
     assert summary["latency_ms"]["frame"]["count"] > 0
     phases = {e.info.get("phase") for e in estimates}
     assert phases - {"warmup"}, phases  # poses came out of the fusion while streaming
