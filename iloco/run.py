@@ -246,8 +246,10 @@ def run_source(
     estimates, on two cores.
     """
     config = configured(config, mode, source.metadata)
-    if config.source.spec is None:
-        config = config.model_copy(update={"source": SourceConfig(spec=source.name)})
+    opened_as = getattr(source, "opened_as", None)  # what ran, whatever the config named
+    if opened_as is not None or config.source.spec is None:
+        spec, options = opened_as or (source.name, {})
+        config = config.model_copy(update={"source": SourceConfig(spec=spec, options=options)})
     estimator = as_estimator(front_end or make_front_end(mode, source.metadata, config))
     loop = SlamLoop(estimator, mode, sinks, config)
     for event in _events(source, estimator, prefetch):

@@ -49,3 +49,17 @@ def test_vo_mode_turns_speed_checks_off_for_invented_frame_times() -> None:
     assert nominal.config.max_speed is None and nominal.config.max_angular_rate is None
     captured = make_front_end("vo", {"timing": "capture"})
     assert captured.config.max_speed is not None and captured.config.max_angular_rate is not None
+
+
+def test_a_run_records_the_source_it_read_however_it_was_started(simulated, tmp_path):
+    """``iloco compare`` and code call run_source without the CLI's bookkeeping: the
+    config.yaml still names the source that ran (and its options), not the config's."""
+    from iloco.config import SlamConfig, SourceConfig, load_config
+
+    path = simulated("room-loop", duration=3.0, fps=15.0, colour_size=(320, 180))
+    src = open_source(path)
+    assert src.opened_as == (str(path), {})
+    stale = SlamConfig(source=SourceConfig(spec="sim:elsewhere", options={"seed": 7}))
+    run_source(src, "imu", tmp_path, config=stale)
+    recorded = load_config(tmp_path / "config.yaml").source
+    assert recorded.spec == str(path) and recorded.options == {}

@@ -80,7 +80,21 @@ def resolved_options(path_or_spec: str | Path, **options) -> dict:
 
 
 def open_source(path_or_spec: str | Path, **options) -> Source:
-    """The source at ``path_or_spec`` ("PATH" or "KIND:PATH"), opened with ``options``."""
+    """The source at ``path_or_spec`` ("PATH" or "KIND:PATH"), opened with ``options``.
+
+    It records how (``source.opened_as``: the spec and :func:`resolved_options`), so that a
+    run of it, however it was started (``iloco compare``, code), writes a ``config.yaml``
+    that opens it again the same way.
+    """
+    source = _open(path_or_spec, **options)
+    try:
+        source.opened_as = (str(path_or_spec), resolved_options(path_or_spec, **options))
+    except AttributeError:  # a source that takes no attributes: runs name it only
+        pass
+    return source
+
+
+def _open(path_or_spec: str | Path, **options) -> Source:
     text = str(path_or_spec)
     kind, _, rest = text.partition(":")
     if kind == "sim":
