@@ -295,6 +295,7 @@ class BackEndWorker:
             raise ValueError(f"unknown executor {executor!r}")
         self._executor = executor
         self._started = False
+        self._released = False
 
     def _start(self) -> None:
         """The worker, started with the first request (a Slam that never fuses starts none)."""
@@ -341,6 +342,8 @@ class BackEndWorker:
             raise RuntimeError(f"worker {self.name} is closed")
         if not self._started:
             self._start()
+        if self._released:
+            self._rebuild_inline()
         req = Request(req.method, req.args, req.tag, len(self._log))
         self._log.append(req)
         self.stats.requests += 1
@@ -377,6 +380,23 @@ class BackEndWorker:
         self._collect(wait_for=float("inf"))
         return self._hand_out(lambda tag: True)
 
+    def release(self) -> list[Result]:
+        """The stream has ended: every outstanding result (waited for), and the worker
+        stopped, so that a finished session holds no process or thread. A later request
+        (a loop added after the end) builds the tenant on this thread from every request
+        so far, and goes on there."""
+        results = self.drain()
+        if self._started and self._tenant is None and not self._released:
+            self._stop_worker(terminate=False)
+            self._released = True
+        return results
+
+    def _rebuild_inline(self) -> None:
+        self._released = False
+        self._tenant = self._make_tenant()
+        for req in self._log:
+            self._tenant.handle(req.method, req.args)
+
     def _hand_out(self, take: Callable[[int], bool]) -> list[Result]:
         out = []
         now = time.perf_counter()
@@ -404,7 +424,7 @@ class BackEndWorker:
     def _collect(self, wait_for: float | None) -> None:
         """Take in the results that are in; then, while a request tagged up to
         ``wait_for`` has none, wait for it."""
-        if self._tenant is not None or not self._started:
+        if self._tenant is not None or not self._started or self._released:
             return
         t0 = time.perf_counter()
         waited = False

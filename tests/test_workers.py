@@ -163,3 +163,20 @@ def test_the_pose_graph_on_a_worker_ends_where_the_serial_one_does():
     assert on_worker.loops == serial.loops == [(0, 8)]
     with pytest.raises(KeyError):
         on_worker.add_odometry(0, 42, np.eye(4), np.eye(6))
+
+
+def test_a_released_worker_stops_and_a_later_request_goes_on_inline():
+    worker = BackEndWorker("acc", Accumulator, executor="process")
+    try:
+        worker.call("add", 2.0)
+        worker.ask(0, "total", 0.0)
+        (res,) = worker.release()
+        assert res.value[0] == 2.0
+        assert worker._process is None  # no process held after the end
+        worker.call("add", 3.0)  # e.g. a loop added after the end: the tenant rebuilt here
+        worker.ask(1, "total", 0.0)
+        (res,) = worker.drain()
+        assert res.value == (5.0, os.getpid())
+    finally:
+        worker.close()
+    assert not worker.stats.failures

@@ -217,6 +217,8 @@ class Slam:
         covariance); it goes to the global pose graph, never to the smoother."""
         self.graph.add_loop(i, j, T_i_from_j, covariance, **kwargs)
         self.graph.optimise()
+        if self._finished:  # no keyframe will come to apply it: now
+            self.graph.sync()
 
     def keyframe_times(self) -> list[float]:
         return [k.t for k in self.fusion.keyframes]

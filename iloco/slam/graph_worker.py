@@ -94,8 +94,9 @@ class PoseGraphOnWorker:
             self._apply(self.worker.due())
 
     def sync(self) -> None:
-        """Every solution asked for, waited for and applied (the end of the stream)."""
-        self._apply(self.worker.drain())
+        """Every solution asked for, waited for and applied (the end of the stream; the
+        worker is released then: a later request rebuilds the graph inline)."""
+        self._apply(self.worker.release())
 
     def _apply(self, results: list[Result]) -> None:
         for res in results:

@@ -19,6 +19,7 @@ def _run(path, workers: WorkersConfig, live: bool = False):
         slam.process(event)
         solutions_seen.add(slam.graph.solution_of)
     trajectory = slam.final_trajectory()
+    assert slam.graph.worker._process is None  # released at the end: no process held
     keyframe_poses = [slam.keyframes.pose(k.index) for k in slam.keyframes]
     summary = slam.summary()
     slam.close()
