@@ -2,8 +2,9 @@
 
 1. The simulator renders a room-loop session (colour, LiDAR depth, IMU, ground truth), once:
    it is cached (:mod:`iloco.sources.sim`), so the next demo starts at once.
-2. The phone emulator streams it over loopback TCP, byte for byte as the iLoco app would and
-   at the app's pace, into the live stream server (what ``iloco serve`` runs): the server
+2. The phone emulator encodes it as the app does (H.264, float16 depth) ahead of time, the
+   phone's own work, then streams it over loopback TCP, byte for byte as the iLoco app would
+   and at the app's pace, into the live stream server (what ``iloco serve`` runs): the server
    records it as it arrives and the full SLAM (``--mode fused``) runs on it live, with the
    live status on screen and colour frames dropped while the SLAM is behind.
 3. When the stream ends, the session's outputs (those of ``iloco run``) are written beside its
@@ -19,6 +20,7 @@ docs/live.md for the figures.
 from __future__ import annotations
 
 import logging
+import pickle
 import threading
 import time
 from collections.abc import Callable
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from iloco.eval import Evaluation
-from iloco.phone.emulator import PhoneEmulator, ReplayStats, source_events
+from iloco.phone.emulator import Packet, PhoneEmulator, ReplayStats, source_events
 from iloco.phone.server import ServerConfig
 from iloco.realtime.runner import LiveResult, LiveRunner
 from iloco.realtime.status import LiveStatus
@@ -70,6 +72,31 @@ def simulated_session(
     return reader
 
 
+def encoded_stream(emulator: PhoneEmulator, truth: SessionReader, say) -> list[Packet]:
+    """The session as the app's packets, encoded once (the phone's work: about 10 s for 30 s
+    of session here) and cached beside its render (about 4 MB a second of session). A cache
+    file that cannot be read is encoded again; one that cannot be written is not kept."""
+    w, h = emulator.resolution or (0, 0)
+    path = truth.path.with_name(f"{truth.path.stem}-app-{w}x{h}-{emulator.fps:g}fps.packets")
+    try:
+        packets = pickle.loads(path.read_bytes())
+        if isinstance(packets, list) and all(isinstance(p, Packet) for p in packets[:1]):
+            return packets
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError):
+        pass
+    start = time.perf_counter()
+    packets = emulator.encode(source_events(truth))
+    spent = time.perf_counter() - start
+    say(f"    encoded as the app sends it in {spent:.0f} s (the phone's work, done ahead; cached)")
+    try:
+        tmp = path.with_suffix(".partial")
+        tmp.write_bytes(pickle.dumps(packets, protocol=pickle.HIGHEST_PROTOCOL))
+        tmp.replace(path)
+    except OSError:
+        pass
+    return packets
+
+
 def run_demo(
     out_dir: str | Path = "iloco-demo",
     duration: float = 30.0,
@@ -93,6 +120,10 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     say(f"1/3 a simulated {duration:g} s room-loop session (seed {seed})")
     truth = simulated_session(duration, seed, say, sim_options)
+    # The phone encodes its pictures on its own chip: here that is done before the stream,
+    # so that the live part leaves this machine's cores to the server and the SLAM.
+    emulator = PhoneEmulator("127.0.0.1", 0, 0, speed=speed, resolution=resolution)
+    packets = encoded_stream(emulator, truth, say)
 
     say(
         f"2/3 streaming it over loopback TCP as the iLoco app would, into the live server, "
@@ -118,15 +149,9 @@ def run_demo(
     errors: list[BaseException] = []
 
     def stream() -> None:
-        emulator = PhoneEmulator(
-            "127.0.0.1",
-            runner.video_port,
-            runner.imu_port,
-            speed=speed,
-            resolution=resolution,
-        )
+        emulator.video_port, emulator.imu_port = runner.video_port, runner.imu_port
         try:
-            emulator.run(source_events(truth))
+            emulator.send(packets)
         except BaseException as err:  # reported below, on the main thread
             errors.append(err)
         sent.__dict__.update(emulator.stats.__dict__)

@@ -112,6 +112,17 @@ def user_acceleration_g(sample: ImuSample) -> tuple[float, float, float]:
     return (float(ua[0]), float(ua[1]), float(ua[2]))
 
 
+@dataclass(frozen=True)
+class Packet:
+    """What the app writes at ``t``: an IMU packet, or one picture's video packets (one per
+    NAL unit, back to back, as one write)."""
+
+    t: float
+    stream: str  # "video" or "imu"
+    data: bytes
+    nal_units: int = 0
+
+
 @dataclass
 class ReplayStats:
     frames: int = 0
@@ -148,39 +159,59 @@ class PhoneEmulator:
         self.stats = ReplayStats()
 
     def run(self, events: Iterable[Event]) -> ReplayStats:
-        """Stream all events, paced, then close both connections."""
-        video = socket.create_connection((self.host, self.video_port), timeout=10)
-        imu = socket.create_connection((self.host, self.imu_port), timeout=10)
+        """Stream all events, paced, encoding each picture as its time comes (as a phone
+        does, but on this machine's cores), then close both connections."""
+        return self.send(self.packets(events))
+
+    def encode(self, events: Iterable[Event]) -> list[Packet]:
+        """Every event as the app's packets, encoded now: the phone's work done ahead, so
+        that streaming them (:meth:`send`) leaves this machine's cores to the server and the
+        SLAM, as a real phone does (``iloco demo``; about 4 MB a second of session at
+        640x360, most of it depth)."""
+        return list(self.packets(events))
+
+    def packets(self, events: Iterable[Event]) -> Iterator[Packet]:
+        """The events as the app's packets, encoded one by one as they are taken."""
         encoder: H264Encoder | None = None
         fmt: AppFormat | None = None
+        for event in events:
+            if isinstance(event, ImuSample):
+                gyro = tuple(float(v) for v in event.gyro)
+                packet = encode_imu_packet(event.t, user_acceleration_g(event), gyro)
+                yield Packet(event.t, "imu", packet)
+                continue
+            if event.colour is None:
+                self.stats.skipped_frames += 1
+                continue
+            if fmt is None:
+                fmt = app_format(event.intrinsics.width, event.intrinsics.height, self.resolution)
+                encoder = H264Encoder(*fmt.video, self.fps, self.keyframe_interval)
+            assert encoder is not None
+            data, units = frame_packets(event, encoder, fmt)
+            yield Packet(event.t, "video", data, units)
+
+    def send(self, packets: Iterable[Packet]) -> ReplayStats:
+        """Write the packets at their times (``speed`` times the app's pace) on the two
+        connections, then close both."""
+        video = socket.create_connection((self.host, self.video_port), timeout=10)
+        imu = socket.create_connection((self.host, self.imu_port), timeout=10)
         t0: float | None = None
         wall0 = time.monotonic()
         try:
-            for event in events:
+            for packet in packets:
                 if t0 is None:
-                    t0 = event.t
+                    t0 = packet.t
                 if self.speed > 0:
-                    delay = wall0 + (event.t - t0) / self.speed - time.monotonic()
+                    delay = wall0 + (packet.t - t0) / self.speed - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                if isinstance(event, ImuSample):
-                    packet = encode_imu_packet(
-                        event.t, user_acceleration_g(event), tuple(float(v) for v in event.gyro)
-                    )
-                    imu.sendall(packet)
+                (imu if packet.stream == "imu" else video).sendall(packet.data)
+                self.stats.bytes += len(packet.data)
+                if packet.stream == "imu":
                     self.stats.imu += 1
-                    self.stats.bytes += len(packet)
-                    continue
-                if event.colour is None:
-                    self.stats.skipped_frames += 1
-                    continue
-                if fmt is None:
-                    fmt = app_format(
-                        event.intrinsics.width, event.intrinsics.height, self.resolution
-                    )
-                    encoder = H264Encoder(*fmt.video, self.fps, self.keyframe_interval)
-                assert encoder is not None
-                self._send_frame(video, encoder, fmt, event)
+                else:
+                    self.stats.frames += 1
+                    self.stats.nal_units += packet.nal_units
         finally:
             for s in (video, imu):
                 try:
@@ -189,15 +220,6 @@ class PhoneEmulator:
                     pass
                 s.close()
         return self.stats
-
-    def _send_frame(
-        self, sock: socket.socket, encoder: H264Encoder, fmt: AppFormat, frame: RgbdFrame
-    ) -> None:
-        packets, units = frame_packets(frame, encoder, fmt)
-        sock.sendall(packets)
-        self.stats.frames += 1
-        self.stats.nal_units += units
-        self.stats.bytes += len(packets)
 
 
 def frame_packets(frame: RgbdFrame, encoder: H264Encoder, fmt: AppFormat) -> tuple[bytes, int]:

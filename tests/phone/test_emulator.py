@@ -13,6 +13,7 @@ from iloco.phone.emulator import (
     app_format,
     replay,
     resize_nearest,
+    source_events,
     user_acceleration_g,
 )
 from iloco.recording import SessionReader
@@ -99,3 +100,28 @@ def test_depth_nearest_neighbour_keeps_values():
     up = resize_nearest(d, 8, 6)
     assert set(np.unique(up)) == set(d.ravel())
     np.testing.assert_array_equal(resize_nearest(up, 4, 3), d)
+
+
+def test_packets_encoded_ahead_are_what_the_live_stream_sends(make_server, simulated, tmp_path):
+    """The demo encodes the session ahead (the phone's work) and caches it beside its render:
+    the same bytes as encoding live, from the cache the second time, and again from the
+    session when the cache file is damaged."""
+    from iloco.demo import encoded_stream
+
+    truth = SessionReader(simulated("room-loop", duration=2.0, fps=15.0, colour_size=(320, 180)))
+    said: list[str] = []
+    emu = PhoneEmulator(resolution=(320, 180), fps=15.0)
+    first = encoded_stream(emu, truth, said.append)
+    live = list(PhoneEmulator(resolution=(320, 180), fps=15.0).packets(source_events(truth)))
+    assert [(p.t, p.stream, p.data) for p in first] == [(p.t, p.stream, p.data) for p in live]
+    assert len(said) == 1  # encoded once ...
+    assert encoded_stream(emu, truth, said.append) == first and len(said) == 1  # ... cached
+    (cache,) = truth.path.parent.glob(f"{truth.path.stem}-app-*.packets")
+    cache.write_bytes(cache.read_bytes()[:1000])  # cut off
+    assert encoded_stream(emu, truth, said.append) == first and len(said) == 2
+    st, _ = make_server(live=False)
+    emu.video_port, emu.imu_port, emu.speed = st.server.video_port, st.server.imu_port, 0
+    sent = emu.send(first)
+    [record] = st.wait_finished(1, timeout=30)
+    assert sent.frames == sum(p.stream == "video" for p in first) > 0
+    assert SessionReader(record.path).topics()[s.TOPIC_VIDEO] == sent.frames
