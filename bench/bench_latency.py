@@ -33,19 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from iloco.phone.emulator import (
-    FORMAT_16_9,
-    AppFormat,
-    app_format,
-    frame_packets,
-    user_acceleration_g,
-)
+from iloco.phone.emulator import FORMAT_16_9, AppFormat, Packet, PhoneEmulator, app_format
 from iloco.phone.server import ServerConfig
-from iloco.phone.wire import encode_imu_packet
 from iloco.realtime.runner import LiveRunner
 from iloco.sources.sim import cache_dir, open_simulated
-from iloco.types import ImuSample, RgbdFrame
-from iloco.video import H264Encoder
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "latency.json"
@@ -53,54 +44,46 @@ RESULTS = ROOT / "bench" / "results" / "latency.json"
 
 def encode_stream(
     reader, duration: float, fmt: AppFormat = FORMAT_16_9
-) -> tuple[list[tuple[float, str, bytes]], dict]:
-    """The first ``duration`` s of the session as the app's packets: (t, stream, bytes)."""
-    encoder = H264Encoder(*fmt.video, 30.0, 30)
-    out: list[tuple[float, str, bytes]] = []
-    t0 = None
+) -> tuple[list[Packet], dict]:
+    """The first ``duration`` s of the session as the app's packets (the emulator's, encoded
+    ahead), and what they hold."""
+    phone = PhoneEmulator(resolution=fmt.video, fps=30.0, keyframe_interval=30)
     start = time.perf_counter()
-    frames = imu = 0
-    for event in reader.events(imu="device_motion"):
-        t0 = event.t if t0 is None else t0
-        if event.t - t0 >= duration:
+    events = reader.events(imu="device_motion")
+    t0 = None
+    out: list[Packet] = []
+    for packet in phone.packets(events):
+        t0 = packet.t if t0 is None else t0
+        if packet.t - t0 >= duration:
             break
-        if isinstance(event, ImuSample):
-            gyro = tuple(float(v) for v in event.gyro)
-            out.append(
-                (event.t, "imu", encode_imu_packet(event.t, user_acceleration_g(event), gyro))
-            )
-            imu += 1
-        elif isinstance(event, RgbdFrame) and event.colour is not None:
-            packets, _ = frame_packets(event, encoder, fmt)
-            out.append((event.t, "video", packets))
-            frames += 1
+        out.append(packet)
     encode_s = time.perf_counter() - start
-    video_bytes = sum(len(b) for _, k, b in out if k == "video")
+    video_bytes = sum(len(p.data) for p in out if p.stream == "video")
     return out, {
-        "frames": frames,
-        "imu": imu,
+        "frames": sum(p.stream == "video" for p in out),
+        "imu": sum(p.stream == "imu" for p in out),
         "encode_s": encode_s,
         "video_mbit_s": 8e-6 * video_bytes / duration,
     }
 
 
-def send(packets: list[tuple[float, str, bytes]], video_port: int, imu_port: int) -> dict:
+def send(packets: list[Packet], video_port: int, imu_port: int) -> dict:
     """Write the packets at their times (the app's pace) on the two connections."""
     socks = {
         "video": socket.create_connection(("127.0.0.1", video_port)),
         "imu": socket.create_connection(("127.0.0.1", imu_port)),
     }
     late = []
-    t0 = packets[0][0]
+    t0 = packets[0].t
     wall0 = time.perf_counter() + 0.2
     try:
-        for t, kind, data in packets:
-            delay = wall0 + (t - t0) - time.perf_counter()
+        for packet in packets:
+            delay = wall0 + (packet.t - t0) - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
             else:
                 late.append(-delay)
-            socks[kind].sendall(data)
+            socks[packet.stream].sendall(packet.data)
     finally:
         for s in socks.values():
             s.shutdown(socket.SHUT_WR)
@@ -128,7 +111,7 @@ def main() -> None:
     reader = open_simulated("room-loop", duration=60.0, timing="app")
     size = tuple(int(v) for v in args.resolution.split("x"))
     fmt = app_format(16, 9, size)
-    name = f"latency-{size[0]}x{size[1]}-{args.duration:g}s.pickle"
+    name = f"latency-{size[0]}x{size[1]}-{args.duration:g}s-packets.pickle"
     cached = cache_dir() / "bench" / name
     if cached.exists():  # the encoded stream of an earlier run (encoding takes a minute)
         packets, stream = pickle.loads(cached.read_bytes())
