@@ -422,6 +422,13 @@ class Slam:
         self.graph.close()
         self.keyframes.close()
 
+    def __enter__(self) -> Slam:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """``with Slam(...) as slam:`` closes it however the block ends."""
+        self.close()
+
 
 def applied(config: WorkersConfig, metadata: dict) -> str:
     """When workers' results are applied: as configured, or ("auto") as soon as they are in

@@ -64,3 +64,14 @@ def test_deterministic_solutions_come_two_keyframes_late(session):
     slam.close()
     # Each solution is applied two keyframes after the one it was asked at, never sooner.
     assert lags and min(lags) == 2
+
+
+def test_a_slam_used_as_a_context_manager_is_closed(session):
+    reader = SessionReader(session)
+    with Slam(metadata=reader.metadata) as slam:
+        for event in reader.events():
+            slam.process(event)
+            if slam.fusing and slam.graph.worker._process is not None:
+                break  # the pose graph's process is running
+        proc = slam.graph.worker._process.proc
+    assert proc.poll() is not None  # stopped with the block
