@@ -444,11 +444,11 @@ def run_command(
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from iloco.config import SlamConfig, SourceConfig
+    from iloco.config import SlamConfig
     from iloco.eval.table import print_evaluation
     from iloco.run import FRONT_ENDS, run_source
     from iloco.sources import SourceError
-    from iloco.sources.registry import open_source, resolved_options
+    from iloco.sources.registry import open_source
 
     slam_config = _load_slam_config(config) or SlamConfig()
     mode = mode or slam_config.mode
@@ -459,11 +459,9 @@ def run_command(
     if slam_config.source.spec == source:  # the same source again: its options, then ours
         options = {**slam_config.source.options, **options}
     try:
-        src = open_source(source, **options)
-        recorded = SourceConfig(spec=source, options=resolved_options(source, **options))
+        src = open_source(source, **options)  # it records how: run_source writes that down
     except SourceError as err:
         _fail(str(err))
-    slam_config = slam_config.model_copy(update={"source": recorded})
     sinks = make_sinks() if make_sinks is not None else None
     columns = (
         TextColumn("{task.description}"),

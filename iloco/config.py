@@ -121,7 +121,7 @@ class PoseGraphConfig(_Model):
 
 
 class WorkersConfig(_Model):
-    """The back-end work beside tracking (:mod:`iloco.slam.workers`)."""
+    """The back-end work beside tracking (:mod:`iloco.workers`)."""
 
     #: Where the global pose graph runs: "process" (beside tracking: GTSAM's calls hold the
     #: GIL, so a thread would only take turns with it), "thread" or "inline" (the serial order).

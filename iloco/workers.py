@@ -87,7 +87,6 @@ class Result:
     value: Any
     asked_at: float  # time.perf_counter() when it was asked for
     compute_s: float  # the worker's time on it
-    ready_at: float = 0.0  # when the caller took it
     late: bool = False
 
 
@@ -324,10 +323,6 @@ class BackEndWorker:
                 return
             self._requests, self._results = self._process.requests, self._process.results
 
-    @property
-    def inline(self) -> bool:
-        return self._tenant is not None
-
     # --- asking --------------------------------------------------------------------------
     def call(self, method: str, *args: Any) -> None:
         """``method(*args)`` on the tenant, in order with the rest; no result."""
@@ -393,16 +388,13 @@ class BackEndWorker:
 
     def _rebuild_inline(self) -> None:
         self._released = False
-        self._tenant = self._make_tenant()
-        for req in self._log:
-            self._tenant.handle(req.method, req.args)
+        self._replay_inline()
 
     def _hand_out(self, take: Callable[[int], bool]) -> list[Result]:
         out = []
         now = time.perf_counter()
         while self._ready and take(self._ready[0].tag):
             res = self._ready.popleft()
-            res.ready_at = now
             delay = now - res.asked_at
             res.late = self.apply == "asap" and delay > self.deadline_s
             self.stats.results += 1
@@ -466,6 +458,11 @@ class BackEndWorker:
         log.error(msg)
         self.stats.failures.append(msg)
         self._stop_worker(terminate=True)
+        self._replay_inline()
+
+    def _replay_inline(self) -> None:
+        """The tenant built on this thread and fed every request so far; the results still
+        owed are computed again."""
         self._tenant = self._make_tenant()
         missing = {r.number for r in self._asked}
         self._asked.clear()

@@ -237,12 +237,16 @@ class RgbdOdometry:
         if extractor is None:
             extractor = self._local.extractor = OrbExtractor(self.config.orb)
         timings: dict[str, float] = {}
-        prepared = prepare_frame(frame, self.config, extractor, timings)
-        self._prepared.put(frame, (prepared, timings))
+        self._prepared.put(frame, (self._prepare(frame, timings, extractor), timings))
 
-    def _prepare(self, frame: RgbdFrame, timings: dict[str, float] | None = None) -> PreparedFrame:
+    def _prepare(
+        self,
+        frame: RgbdFrame,
+        timings: dict[str, float] | None = None,
+        extractor: OrbExtractor | None = None,
+    ) -> PreparedFrame:
         timings = self.timings if timings is None else timings
-        return prepare_frame(frame, self.config, self._extractor, timings)
+        return prepare_frame(frame, self.config, extractor or self._extractor, timings)
 
     # -- keyframes ------------------------------------------------------------------------
 

@@ -93,7 +93,7 @@ class LiveSession:
         if max_frames < 1 or maxsize < 1:
             raise ValueError("maxsize and max_frames must be >= 1")
         self.name = name
-        # "live": the SLAM applies its workers' results as soon as they are in (iloco.slam.workers).
+        # "live": the SLAM applies its workers' results as soon as they are in (iloco.workers).
         self._metadata = {**metadata, "live": True}
         self._reorderer = Reorderer(window)
         self.maxsize = maxsize
