@@ -126,6 +126,9 @@ class WorkersConfig(_Model):
     #: Where the global pose graph runs: "process" (beside tracking: GTSAM's calls hold the
     #: GIL, so a thread would only take turns with it), "thread" or "inline" (the serial order).
     pose_graph: Literal["process", "thread", "inline"] = "process"
+    #: Where the RGB-D VO's local map (its bundle adjustment) runs: numpy that holds the GIL
+    #: between its calls, so a process as well.
+    local_map: Literal["process", "thread", "inline"] = "process"
     #: When a worker's result is applied: "deterministic" (``delay_keyframes`` keyframes after
     #: the one it was asked for, waited for there: the same output run after run), "asap" (as
     #: soon as it is in; later than ``deadline_s`` is counted late), "auto": asap for a live

@@ -54,6 +54,9 @@ class PoseEstimate:
     anchors: tuple[Measurement, ...] = ()
     #: A new keyframe's own record (front ends that make keyframes), for the keyframe store.
     snapshot: KeyframeSnapshot | None = None
+    #: Earlier keyframes measured again by the local map's adjustment (the VO's local BA),
+    #: handed out with the estimate that applied them.
+    map_measurements: tuple[MapMeasurement, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +64,17 @@ class Measurement:
     """A measured motion ``T_ref_from_cam`` from the frame at ``ref_t``, with its 6x6
     ``covariance`` (GTSAM's ``(omega, v)``)."""
 
+    ref_t: float
+    T_ref_from_cam: NDArray[np.float64]
+    covariance: NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class MapMeasurement:
+    """The local map's measurement of the keyframe at ``t``: ``T_ref_from_cam`` from the
+    keyframe at ``ref_t`` (both refined in one bundle adjustment), its 6x6 ``covariance``."""
+
+    t: float
     ref_t: float
     T_ref_from_cam: NDArray[np.float64]
     covariance: NDArray[np.float64]

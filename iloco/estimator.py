@@ -126,7 +126,9 @@ class FrontEndEstimator:
         return isinstance(event, self._step_type)
 
     def finish(self) -> None:
-        pass
+        finish = getattr(self.front, "finish", None)
+        if finish is not None:
+            finish()
 
     def trajectory(self) -> Trajectory:
         return self.front.trajectory()
@@ -135,13 +137,16 @@ class FrontEndEstimator:
         return self.front.trajectory()
 
     def report(self) -> dict:
-        return {}
+        mapping = getattr(self.front, "local_mapping", None)
+        return {} if mapping is None else {"local_map": mapping.stats()}
 
     def write_outputs(self, folder: Path) -> None:
         pass
 
     def close(self) -> None:
-        pass
+        close = getattr(self.front, "close", None)
+        if close is not None:
+            close()
 
 
 def as_estimator(odometry: object) -> Estimator:

@@ -169,6 +169,18 @@ def se3_log(T: ArrayLike) -> FloatArray:
     return np.concatenate([omega, v])
 
 
+def adjoint(T: ArrayLike) -> FloatArray:
+    """SE(3) adjoint in ``(omega, v)`` order: ``T exp(xi) T^-1 = exp(Ad(T) xi)``; moves a
+    right-tangent covariance between frames (``Ad C Ad^T``)."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = skew(t) @ R
+    return A
+
+
 def make_pose(R: ArrayLike | None = None, t: ArrayLike | None = None) -> FloatArray:
     """4x4 pose from a rotation and a translation (identity where omitted)."""
     T = np.eye(4)

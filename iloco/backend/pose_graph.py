@@ -46,6 +46,7 @@ class PoseGraph:
         self._pending_keys: set[int] = set()
         self._estimate: gtsam.Values | None = gtsam.Values()  # None: stale, fetch on demand
         self.num_loops = 0
+        self.num_constraints = 0
         #: The loop closures' keyframe pairs ``(i, j)``, in the order they came.
         self.loops: list[tuple[int, int]] = []
 
@@ -88,6 +89,14 @@ class PoseGraph:
         self._between(i, j, T_i_from_j, robust_noise(covariance, kernel, k))
         self.num_loops += 1
         self.loops.append((int(i), int(j)))
+
+    def add_constraint(
+        self, i: int, j: int, T_i_from_j: ArrayLike, covariance: ArrayLike, kernel: str = "cauchy"
+    ) -> None:
+        """A further measured motion between keyframes that is not a loop (the local map's
+        adjustment of a keyframe against one it saw again), robust."""
+        self._between(i, j, T_i_from_j, robust_noise(covariance, kernel))
+        self.num_constraints += 1
 
     def _between(self, i: int, j: int, T: ArrayLike, noise: gtsam.noiseModel.Base) -> None:
         for key in (i, j):
@@ -172,7 +181,7 @@ class PoseGraphTenant:
         if method == "optimise":
             self.graph.optimise(*args)
             return self.solution()
-        if method not in ("add_keyframe", "add_odometry", "add_loop"):
+        if method not in ("add_keyframe", "add_odometry", "add_loop", "add_constraint"):
             raise ValueError(f"the pose graph has no request {method!r}")
         getattr(self.graph, method)(*args)
         return None

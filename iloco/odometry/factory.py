@@ -12,14 +12,24 @@ from iloco.odometry.base import Odometry
 FRONT_END_KINDS = ("vo", "icp", "imu")
 
 
-def make_odometry(kind: str, config: SlamConfig | None = None) -> Odometry:
+def make_odometry(
+    kind: str, config: SlamConfig | None = None, apply: str | None = None
+) -> Odometry:
     """The ``kind`` front end with its section of ``config`` (already adjusted to the source:
-    :func:`iloco.config.for_source`)."""
+    :func:`iloco.config.for_source`); ``apply``: when its workers' results are applied
+    (the caller's resolution of ``workers.apply: auto``; deterministic when not given)."""
     config = config or SlamConfig()
     if kind == "vo":
         from iloco.odometry.rgbd import RgbdOdometry
 
-        return RgbdOdometry(config.vo)
+        w = config.workers
+        worker = {
+            "executor": w.local_map,
+            "apply": apply or ("deterministic" if w.apply == "auto" else w.apply),
+            "delay": w.delay_keyframes,
+            "deadline_s": w.deadline_s,
+        }
+        return RgbdOdometry(config.vo, local_map_worker=worker)
     if kind == "icp":
         from iloco.odometry.icp import DepthIcpOdometry
 

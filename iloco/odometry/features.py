@@ -431,7 +431,7 @@ def match(
     if len(q) == 0 or len(train) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     j, d1, d2 = train.nearest_two(q)
-    ok = (j >= 0) & (d1 <= c.max_distance) & (d1 < c.ratio * d2)
+    ok = (j >= 0) & (d1 <= c.max_distance) & ((d1 < c.ratio * d2) | (c.ratio >= 1.0))
     i = np.flatnonzero(ok)
     j = j[ok]
     if c.mutual and len(i):
@@ -490,7 +490,7 @@ def match_candidates(
     d1 = sd[starts].astype(float)
     d2 = np.where(ends - starts > 1, sd[np.minimum(starts + 1, len(sd) - 1)], np.inf)
     q_best, t_best = sq[starts], st[starts]
-    ok = (d1 <= c.max_distance) & (d1 < c.ratio * d2)
+    ok = (d1 <= c.max_distance) & ((d1 < c.ratio * d2) | (c.ratio >= 1.0))
     if c.mutual:
         # Nearest query per train point: sort the pairs by (train, distance).
         order_t = np.argsort(tj * 512 + dist, kind="stable")
@@ -600,7 +600,7 @@ def _guided_match_kernel(quv, q64, puv, t64, gate, ratio, max_distance, mutual):
         j = q_t[i]
         if j < 0 or q_d1[i] > max_distance:
             continue
-        if q_d2[i] < big and not (q_d1[i] < ratio * q_d2[i]):
+        if ratio < 1.0 and q_d2[i] < big and not (q_d1[i] < ratio * q_d2[i]):
             continue
         if mutual and t_q[j] != i:
             continue

@@ -6,6 +6,7 @@ small synthetic cases:
 * :func:`kabsch` — the least-squares rigid transform between two point sets (SVD).
 * :func:`ransac_rigid` — Kabsch inside RANSAC, for 3D-3D matches with outliers.
 * :func:`pnp_ransac` — OpenCV's PnP-RANSAC on 3D-2D matches, as ``T_cam_from_points``.
+* :func:`fuse_poses` — several measurements of one pose as their information-weighted mean.
 * :func:`refine_pose` — Gauss-Newton on reprojection (and optionally depth) residuals with a
   Huber loss; it also returns the pose covariance from the Jacobian.
 
@@ -25,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from iloco.geometry import invert_pose, se3_log, so3_log
+from iloco.geometry import invert_pose, se3_exp, se3_log, so3_log
 from iloco.odometry.lie_kernels import compose_kernel, se3_exp_kernel, solve_small_kernel
 from iloco.odometry.normals import jit_cached
 
@@ -636,9 +637,58 @@ def relative_motion(T_a: ArrayLike, T_b: ArrayLike) -> tuple[float, float]:
     return float(np.linalg.norm(D[:3, 3])), float(np.linalg.norm(so3_log(D[:3, :3])))
 
 
+def fuse_poses(
+    T_first: FloatArray,
+    candidates: list[tuple[FloatArray, FloatArray]],
+    gate_chi2: float = 22.5,
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """One pose from several measurements of it: the information-weighted mean in the tangent
+    space at ``T_first`` (the first candidate's pose).
+
+    ``candidates``: ``(T_world_from_cam, covariance 6x6 on the right tangent)``, the first one
+    the reference the others are gated against: one that differs from it by more than
+    ``gate_chi2`` (chi-square, 6 dof, in their summed covariance) is left out. Measuring a new
+    keyframe against several earlier keyframes and fusing the results means its pose no
+    longer carries the previous keyframe's error alone. Returns the pose and which
+    candidates were used.
+    """
+    T0 = np.asarray(T_first, float)
+    deltas = [se3_log(invert_pose(T0) @ np.asarray(T, float)) for T, _ in candidates]
+    covs = [np.asarray(C, float) for _, C in candidates]
+    used = np.zeros(len(candidates), bool)
+    H = np.zeros((6, 6))
+    b = np.zeros(6)
+    for j, (d, C) in enumerate(zip(deltas, covs, strict=True)):
+        if not np.isfinite(C).all() or not np.isfinite(d).all():
+            continue
+        if j > 0 and used[0]:
+            e = d - deltas[0]
+            try:
+                chi2 = float(e @ np.linalg.solve(C + covs[0], e))
+            except np.linalg.LinAlgError:
+                continue
+            if not chi2 <= gate_chi2:
+                continue
+        try:
+            info = np.linalg.inv(C)
+        except np.linalg.LinAlgError:
+            continue
+        H += info
+        b += info @ d
+        used[j] = True
+    if not used.any():
+        return T0.copy(), used
+    try:
+        delta = np.linalg.solve(H, b)
+    except np.linalg.LinAlgError:
+        return T0.copy(), np.zeros(len(candidates), bool)
+    return T0 @ se3_exp(delta), used
+
+
 __all__ = [
     "RansacResult",
     "Refinement",
+    "fuse_poses",
     "kabsch",
     "pnp_ransac",
     "pose_chi2",

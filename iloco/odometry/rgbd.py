@@ -39,11 +39,13 @@ cannot know gravity.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from iloco.estimates import MapMeasurement
 from iloco.geometry import invert_pose
 from iloco.odometry.base import (
     KeyframeSnapshot,
@@ -53,8 +55,8 @@ from iloco.odometry.base import (
     TrackingState,
 )
 from iloco.odometry.features import OrbExtractor
-from iloco.odometry.local_map import fuse_poses
 from iloco.odometry.motion_model import MotionModel, gyro_rotation
+from iloco.odometry.pose_solvers import fuse_poses
 from iloco.odometry.rgbd_depth import (
     FrameAligner,
     IcpAligner,
@@ -75,6 +77,7 @@ from iloco.odometry.rgbd_keyframe import (
     to_colour_pixels,
     view_overlap,
 )
+from iloco.odometry.rgbd_mapping import Correction, LocalMapping
 from iloco.odometry.rgbd_recovery import DENSE_RETRY, DenseRetry, Retracker, check_weak_vision
 from iloco.odometry.rgbd_tracking import Registration, register_frame, track_visual
 from iloco.odometry.settings import RgbdVoConfig
@@ -130,6 +133,7 @@ class RgbdOdometry:
         config: RgbdVoConfig | None = None,
         fallback: FrameAligner | Odometry | str | None = "auto",
         initial_pose: FloatArray | None = None,
+        local_map_worker: dict | None = None,
     ) -> None:
         self.config = config or RgbdVoConfig()
         self._extractor = OrbExtractor(self.config.orb)
@@ -166,6 +170,14 @@ class RgbdOdometry:
         self.last_inlier_pixels: FloatArray | None = None
         #: Frames made ready ahead by :meth:`prepare` (a worker thread), with their timings.
         self._prepared: PreparedFrames[tuple[PreparedFrame, dict[str, float]]] = PreparedFrames()
+        #: Local mapping (``local_ba``) on its worker; ``local_map_worker``: its
+        #: :class:`~iloco.workers.BackEndWorker` settings (default: on this thread, results
+        #: two keyframes late, as a process worker applies them offline).
+        self.local_mapping: LocalMapping | None = None
+        if self.config.local_ba:
+            worker = {"executor": "inline", **(local_map_worker or {})}
+            self.local_mapping = LocalMapping(self.config.local_map, **worker)
+        self._map_measurements: list[MapMeasurement] = []
 
     # -- the Odometry protocol ------------------------------------------------------------
 
@@ -271,7 +283,11 @@ class RgbdOdometry:
         )
 
     def _new_keyframe(
-        self, prep: PreparedFrame, T_world: FloatArray, track: Track | None = None
+        self,
+        prep: PreparedFrame,
+        T_world: FloatArray,
+        track: Track | None = None,
+        ref: Keyframe | None = None,
     ) -> KeyframeSnapshot:
         """Make ``prep`` the keyframe (a visual one when it has the features with depth, its
         pose anchored on the keyframes before: :meth:`_anchor_keyframe`) and hand out its
@@ -293,7 +309,78 @@ class RgbdOdometry:
         self._retracker.keyframe_replaced(old)
         self.keyframes.append(prep.frame.t)
         self._kf = kf
+        if visual and self.local_mapping is not None:
+            self._map_keyframe(prep, kf, ref, track)
         return keyframe_snapshot(prep, kf.T_world_from_kf)
+
+    # -- local mapping --------------------------------------------------------------------
+
+    def _map_keyframe(
+        self, prep: PreparedFrame, kf: Keyframe, ref: Keyframe | None, track: Track | None
+    ) -> None:
+        """The new keyframe to the local map with the tracker's measurements of it (``track``
+        against ``ref``: the keyframe, or what re-tracking found), and the corrections due
+        now applied (this keyframe's pose included)."""
+        mapping = self.local_mapping
+        assert mapping is not None
+        corrections = []
+        measurements: tuple[Measurement, ...] = ()
+        if self._lost_since is not None or ref is None:
+            corrections = mapping.lost()  # a new map: the old one's poses mean nothing here
+        elif track is not None and track.covariance is not None:
+            scale = self.config.covariance_scale
+            tracked = Measurement(ref.t, track.T_kf_from_cur.copy(), track.covariance * scale)
+            measurements = (tracked, *kf.anchors)
+        feats = prep.features
+        t0 = time.perf_counter()
+        corrections += mapping.keyframe(
+            kf.t,
+            kf.T_world_from_kf,
+            prep.K,
+            feats.uv,
+            feats.descriptors,
+            feats.octave,
+            prep.depth,
+            measurements,
+        )
+        self.timings["local_map_wait"] = time.perf_counter() - t0
+        for corr in corrections:
+            self._apply_correction(corr)
+
+    def _apply_correction(self, corr: Correction) -> None:
+        """The local map refined the keyframe at ``corr.t``: every keyframe tracked against
+        goes where it says, and the motion model with the newest."""
+        seen: set[int] = set()
+        refs = [self._kf, *self._anchors, *self._retracker.recent]
+        for ref in refs:
+            for r in (ref, None if ref is None else ref.dense):
+                if r is None or id(r) in seen:
+                    continue
+                seen.add(id(r))
+                r.T_world_from_kf = corr.pose(r.t, r.T_world_from_kf)
+        self._retracker.moved(corr.pose)
+        m = self._motion
+        if m.last_T is not None and m.last_t is not None:
+            m.last_T = corr.pose(m.last_t, m.last_T)
+        if corr.measurement is not None:
+            self._map_measurements.append(corr.measurement)
+
+    def finish(self) -> None:
+        """The stream ended: the local map's last refinements taken (nothing comes after them
+        to correct) and its worker stopped."""
+        if self.local_mapping is not None:
+            for corr in self.local_mapping.finish():
+                if corr.measurement is not None:
+                    self._map_measurements.append(corr.measurement)
+
+    def take_map_measurements(self) -> tuple[MapMeasurement, ...]:
+        """The local map's measurements applied since the last call (for a back end)."""
+        out, self._map_measurements = tuple(self._map_measurements), []
+        return out
+
+    def close(self) -> None:
+        if self.local_mapping is not None:
+            self.local_mapping.close()
 
     def _anchor_keyframe(
         self, prep: PreparedFrame, T_world: FloatArray, track: Track | None
@@ -497,7 +584,7 @@ class RgbdOdometry:
         # A frame a second chance found becomes the keyframe: the old one no longer tracks,
         # so later frames match this newest view.
         if found_by or needs_keyframe(prep, kf, track, t, cfg):
-            snapshot = self._new_keyframe(prep, T_world, track)
+            snapshot = self._new_keyframe(prep, T_world, track, kf)
             assert self._kf is not None
             # The keyframe's pose may have been refined from the keyframes before it.
             estimate = replace(
@@ -506,6 +593,7 @@ class RgbdOdometry:
                 T_world_from_cam=self._kf.T_world_from_kf.copy(),
                 anchors=self._kf.anchors,
                 snapshot=snapshot,
+                map_measurements=self.take_map_measurements(),
             )
         self._retracker.remember_previous(prep, estimate.T_world_from_cam)
         return estimate

@@ -77,6 +77,14 @@ class Retracker:
         self._previous = (prep, T_world.copy()) if prep.can_be_reference(self.config) else None
         self._previous_ref = None
 
+    def moved(self, pose: Callable[[float, FloatArray], FloatArray]) -> None:
+        """The local map corrected the world: the previous frame goes where ``pose(t, T)``
+        puts it (the recent keyframes are the VO's own, moved with the rest)."""
+        if self._previous is not None:
+            prep, T = self._previous
+            self._previous = (prep, pose(prep.frame.t, T))
+            self._previous_ref = None
+
     def references(self, kf: Keyframe | None) -> list[tuple[str, Keyframe]]:
         """Where a frame that failed against the keyframe ``kf`` is tried next: the previous
         tracked frame (nearest in time), then recent keyframes, newest first."""

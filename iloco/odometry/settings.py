@@ -53,6 +53,7 @@ class MatchConfig:
 
     __pydantic_config__ = _STRICT
 
+    #: Lowe's ratio (best < ratio x second best); 1 or more: no ratio test (the nearest).
     ratio: float = 0.8
     mutual: bool = True
     max_distance: int = 80
@@ -184,6 +185,55 @@ class ImuOdometryConfig:
 
 
 @dataclass(frozen=True)
+class LocalMapConfig:
+    """The VO's local map (:mod:`iloco.odometry.local_map`): the window's size, association,
+    culling and the solver's knobs."""
+
+    __pydantic_config__ = _STRICT
+
+    #: Keyframes that move in one adjustment: the new one and its most covisible ones.
+    window: int = 6
+    #: Other keyframes seeing the window's landmarks, held fixed (the most covisible first).
+    fixed: int = 6
+    #: A keyframe is covisible with the new one when they share this many landmarks.
+    min_shared: int = 15
+    #: Guided association: a landmark matches a feature within this window (px) around where
+    #: the new keyframe's pose puts it; matches farther than ``max_association_px`` from it,
+    #: or whose depth disagrees by more than ``max_depth_ratio``, are dropped.
+    gate_px: float = 10.0
+    max_association_px: float = 5.0
+    max_depth_ratio: float = 0.1
+    #: Landmarks farther than this from the camera are not looked for (m).
+    max_range: float = 8.0
+    #: Duplicates: an unmatched landmark within ``merge_px`` of a matched feature, within
+    #: ``merge_hamming`` bits of its descriptor and ``merge_distance`` (m) of its landmark.
+    merge_px: float = 3.0
+    merge_hamming: int = 50
+    merge_distance: float = 0.05
+    #: Pixel noise at pyramid level 0 (px) and the pyramid's scale per level.
+    sigma_px: float = 1.0
+    scale_factor: float = 1.2
+    #: Depth noise (m): sigma = a + b * z.
+    depth_sigma: tuple[float, float] = (0.005, 0.01)
+    #: Huber thresholds in sigmas (observations, priors); observations beyond
+    #: ``outlier_chi`` after the refinement are detached from their landmark.
+    huber: float = 2.0
+    prior_huber: float = 3.0
+    outlier_chi: float = 4.0
+    #: The tracker's relative measurements as priors: their covariance times this.
+    prior_scale: float = 1.0
+    iterations: int = 5
+    #: A landmark takes part once this many keyframes of the problem see it.
+    min_observations: int = 2
+    #: Point culling: found / visible below ``cull_ratio`` once visible ``cull_visible`` times.
+    cull_ratio: float = 0.25
+    cull_visible: int = 5
+    #: Keyframe culling: this share of its landmarks seen by ``redundant_observers`` others.
+    redundant_share: float = 0.9
+    redundant_observers: int = 3
+
+
+@dataclass(frozen=True)
 class RgbdVoConfig:
     """The knobs of the RGB-D front end (defaults suit 640x360 colour + 320x180 depth)."""
 
@@ -283,6 +333,11 @@ class RgbdVoConfig:
     #: do not add up one step at a time. 0: off.
     keyframe_anchors: int = 1
     anchor_chi2: float = 22.5
+    #: Local mapping: each keyframe's features associated with the whole map's landmarks and
+    #: a window of covisible keyframes bundle-adjusted (:mod:`iloco.odometry.local_map`), its
+    #: corrections taken back (``iloco run --no-local-ba`` turns it off).
+    local_ba: bool = True
+    local_map: LocalMapConfig = field(default_factory=LocalMapConfig)
     #: The anchors' tracks solved jointly with depth ICP as weak tracks are (``joint_inliers``).
     anchor_joint: bool = True
     #: Re-tracking: a frame vision cannot track against the keyframe is tried against the

@@ -49,7 +49,7 @@ from iloco.backend.imu_params import imu_params_for
 from iloco.backend.pose_graph import PoseGraphTenant
 from iloco.backend.smoother import VisualInertialSmoother
 from iloco.config import KeyframeStoreConfig, SlamConfig, WorkersConfig, for_source
-from iloco.geometry import R_CAM_FROM_DEV, invert_pose, make_pose
+from iloco.geometry import R_CAM_FROM_DEV, adjoint, invert_pose, make_pose
 from iloco.keyframes import KeyframeImages, KeyframeStore
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
 from iloco.odometry.factory import make_odometry
@@ -228,7 +228,9 @@ class Slam:
         if self._front is None:
             with self._front_lock:  # preparing threads may ask for it first, and at once
                 if self._front is None:
-                    self._front = make_odometry(front_end_kind(self.config, frame), self.config)
+                    kind = front_end_kind(self.config, frame)
+                    apply = applied(self.config.workers, self.metadata)
+                    self._front = make_odometry(kind, self.config, apply)
         return self._front
 
     def _warm_up(self, rec: FrameRecord, clock: dict) -> PoseEstimate:
@@ -290,8 +292,27 @@ class Slam:
             t_graph = time.perf_counter()
             self.feed.keyframe_added(state.index)
             clock["pose_graph_ms"] = 1e3 * (time.perf_counter() - t_graph)
+        if rec.estimate.map_measurements:
+            self._add_map_measurements(rec.estimate.map_measurements)
         kf = self.fusion.latest.index
         return self.log.fused_frame(rec, t, T_world_cam, kf, pose_from, state is not None, replay)
+
+    def _add_map_measurements(self, measurements) -> None:
+        """The local map's refinements of earlier keyframes (the VO's local BA: a keyframe
+        against the most covisible one that stayed fixed, often one seen a lap before) as
+        pose-graph constraints between the keyframes made from those frames; the smoother's
+        chain already holds the tracking they were refined from."""
+        Ad = adjoint(self.T_dev_from_cam)
+        T_cd = self._T_cam_from_dev
+        for m in measurements:
+            ref, kf = self.keyframes.by_stamp(m.ref_t), self.keyframes.by_stamp(m.t)
+            if ref is None or kf is None or ref.index == kf.index:
+                self.stats.map_unmatched += 1
+                continue
+            T_dev = self.T_dev_from_cam @ m.T_ref_from_cam @ T_cd
+            cov = self.fusion.floored(m.covariance)
+            self.graph.add_constraint(ref.index, kf.index, T_dev, Ad @ cov @ Ad.T)
+            self.stats.map_constraints += 1
 
     def _new_keyframe(self, index: int, t: float, rec: FrameRecord, T_world_from_dev) -> None:
         """THE place each pose-graph keyframe is made, the start's (0) and every smoother
@@ -364,6 +385,11 @@ class Slam:
         if not self.fusing and self._frames and self._imu_log:
             self._start_fusion()
         self.timing.finish()
+        front_finish = getattr(self._front, "finish", None)
+        if front_finish is not None:  # the local map's last refinements
+            front_finish()
+            if self.fusing:
+                self._add_map_measurements(self._front.take_map_measurements())
         if self.fusing:
             self.feed.flush(final=True)
             self.graph.optimise()
@@ -387,7 +413,9 @@ class Slam:
             "world_frame": self.world_frame,
             **self.stats.counts(),
             "pose_graph_loops": self.graph.num_loops,
+            "pose_graph_constraints": self.graph.num_constraints,
             "workers": {"pose_graph": self.graph.worker.stats.as_dict()},
+            **local_map_summary(self._front),
         }
 
     def timings(self) -> dict:
@@ -421,6 +449,9 @@ class Slam:
         pictures)."""
         self.graph.close()
         self.keyframes.close()
+        front_close = getattr(self._front, "close", None)
+        if front_close is not None:
+            front_close()
 
     def __enter__(self) -> Slam:
         return self
@@ -428,6 +459,13 @@ class Slam:
     def __exit__(self, *exc: object) -> None:
         """``with Slam(...) as slam:`` closes it however the block ends."""
         self.close()
+
+
+def local_map_summary(front: object) -> dict:
+    """The front end's local map in ``run.json`` (``local_map``: cost, window and map sizes,
+    its worker), or nothing when it has none."""
+    mapping = getattr(front, "local_mapping", None)
+    return {} if mapping is None else {"local_map": mapping.stats()}
 
 
 def applied(config: WorkersConfig, metadata: dict) -> str:

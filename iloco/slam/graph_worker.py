@@ -37,6 +37,7 @@ class PoseGraphOnWorker:
         self._optimised: dict[int, FloatArray] = {}
         self._newest = -1
         self.num_loops = 0
+        self.num_constraints = 0
         #: The loop closures' keyframe pairs ``(i, j)``, in the order they came.
         self.loops: list[tuple[int, int]] = []
         #: The keyframe whose optimisation the poses are (-1: none yet).
@@ -73,6 +74,14 @@ class PoseGraphOnWorker:
         self.worker.call("add_loop", *args)
         self.num_loops += 1
         self.loops.append((int(i), int(j)))
+
+    def add_constraint(
+        self, i: int, j: int, T_i_from_j: ArrayLike, covariance: ArrayLike, kernel: str = "cauchy"
+    ) -> None:
+        self._check(i, j)
+        args = (int(i), int(j), _copy(T_i_from_j), _copy(covariance), kernel)
+        self.worker.call("add_constraint", *args)
+        self.num_constraints += 1
 
     def optimise(self, iterations: int = 3) -> None:
         """Asked for under the newest keyframe; applied when the worker's schedule says."""

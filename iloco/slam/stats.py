@@ -27,6 +27,10 @@ class Stats:
     relative_composed: int = 0
     imu_only: int = 0
     anchors: int = 0
+    #: The local map's measurements (the VO's local BA) taken as pose-graph constraints, and
+    #: those whose keyframes the graph does not hold (the warm-up's, a smoother skip).
+    map_constraints: int = 0
+    map_unmatched: int = 0
     per_frame: list = field(default_factory=list)
     imu_ms: deque = field(default_factory=lambda: deque(maxlen=IMU_TIMES_KEPT))
     imu_ms_max: float = 0.0
@@ -48,6 +52,8 @@ class Stats:
                 "composed": self.relative_composed,
                 "imu_only": self.imu_only,
                 "anchors": self.anchors,
+                "local_map": self.map_constraints,
+                "local_map_unmatched": self.map_unmatched,
             },
         }
 

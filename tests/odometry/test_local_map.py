@@ -1,6 +1,7 @@
-"""Keyframes placed from more than one keyframe: pose fusion, the local bundle adjustment
-(solver on synthetic scenes, the window on keyframes), and anchored keyframes in the RGB-D VO
-on a simulated room loop against ground truth."""
+"""Keyframes placed from more than one keyframe: pose fusion, the bundle adjustment (solver
+on synthetic scenes, with relative-pose priors and covariances), the local map (association
+across the map, merging, culling, its window), and anchored keyframes in the RGB-D VO on a
+simulated room loop against ground truth."""
 
 from dataclasses import replace
 
@@ -8,7 +9,9 @@ import numpy as np
 import pytest
 
 from iloco.geometry import invert_pose, make_pose, se3_exp, se3_log, so3_exp
-from iloco.odometry.local_map import LocalMap, LocalMapConfig, bundle_adjust, skew_batch
+from iloco.odometry.bundle import PosePrior, bundle_adjust, skew_batch
+from iloco.odometry.local_map import LocalMap
+from iloco.odometry.settings import LocalMapConfig
 from iloco.types import Intrinsics
 
 K = Intrinsics(500.0, 500.0, 320.0, 180.0, 640, 360)
@@ -114,9 +117,15 @@ def _features(T, X, desc, rng, px_noise=0.5, depth_noise=0.01):
     return uv, desc[idx], np.zeros(len(idx), np.int32), z
 
 
+def _map_add(lm, k, T, X, desc, rng, guess=None, **kw):
+    """Keyframe ``k`` seen from the true pose ``T``, placed at ``guess`` (default: ``T``)."""
+    uv, d, octave, z = _features(T, X, desc, rng, **kw)
+    return lm.add_keyframe(float(k), T if guess is None else guess, K, uv, d, octave, z)
+
+
 def test_local_map_cuts_the_error_a_new_keyframe_brings():
     """Keyframes placed with a 4 mm error each (as one-frame tracking does) come out of the
-    window closer to the truth, and the window never keeps more than its size."""
+    window closer to the truth: the keyframes they share landmarks with hold them."""
     poses, X = _scene(n_kf=8, n_pt=600, seed=5)
     rng = np.random.default_rng(6)
     desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
@@ -127,13 +136,12 @@ def test_local_map_cuts_the_error_a_new_keyframe_brings():
         if k > 0:
             noise = np.r_[0.0015 * rng.standard_normal(3), 0.004 * rng.standard_normal(3)]
             guess = T @ se3_exp(noise)
-        uv, d, octave, z = _features(T, X, desc, rng)
-        update = lm.add_keyframe(guess, K, uv, d, octave, z)
+        update = _map_add(lm, k, T, X, desc, rng, guess)
         if k > 0:
             before.append(_pose_error(T, guess)[0])
             after.append(_pose_error(T, update.T_world_from_cam)[0])
             assert update.matched > 100
-        assert len(lm) <= 5
+            assert update.window <= 5
     assert np.mean(after) < 0.5 * np.mean(before), (np.mean(before), np.mean(after))
 
 
@@ -142,19 +150,127 @@ def test_local_map_reset_starts_afresh():
     rng = np.random.default_rng(8)
     desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
     lm = LocalMap()
-    lm.add_keyframe(poses[0], K, *_features(poses[0], X, desc, rng))
+    _map_add(lm, 0, poses[0], X, desc, rng)
     assert len(lm.landmarks) > 100
     lm.reset()
-    update = lm.add_keyframe(poses[1], K, *_features(poses[1], X, desc, rng))
+    update = _map_add(lm, 1, poses[1], X, desc, rng)
     assert len(lm) == 1 and update.matched == 0
     np.testing.assert_array_equal(update.T_world_from_cam, poses[1])
+
+
+def test_a_keyframe_that_comes_back_is_held_by_the_first_ones_landmarks():
+    """The camera walks 0.5 m away and back with 1.5 mm (and 0.3 mrad) of drift per keyframe,
+    as one-frame tracking drifts; the keyframes on the way back match the landmarks the way
+    out made (association over the whole map, not only the last keyframes), and the last
+    one's error is a fraction of the drift."""
+    rng = np.random.default_rng(11)
+    n = 12
+    out = [make_pose(so3_exp([0, 0, 0]), [0.1 * k, 0, 0]) for k in range(n // 2)]
+    poses = out + out[::-1]
+    X = np.c_[rng.uniform(-2, 2.6, 3000), rng.uniform(-1.2, 1.2, 3000), rng.uniform(1.5, 4, 3000)]
+    desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
+    lm = LocalMap(LocalMapConfig(window=4, fixed=4))
+    drift = np.eye(4)
+    for k, T in enumerate(poses):
+        if k > 0:
+            drift = drift @ se3_exp(np.r_[0.0003 * rng.standard_normal(3), [0.0015, 0.0005, 0]])
+        update = _map_add(lm, k, T, X, desc, rng, drift @ T)
+    last_error = _pose_error(poses[-1], update.T_world_from_cam)[0]
+    drifted = _pose_error(poses[-1], drift @ poses[-1])[0]
+    assert drifted > 0.012
+    assert update.fixed > 0 and update.matched > 200
+    assert last_error < 0.25 * drifted, (drifted, last_error)
+
+
+def test_landmarks_made_twice_are_merged():
+    """A keyframe placed 20 cm off matches nothing and makes its own copy of every point;
+    the next, placed right, sees both copies at once and merges them."""
+    poses, X = _scene(n_kf=3, n_pt=400, seed=12)
+    rng = np.random.default_rng(13)
+    desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
+    lm = LocalMap()
+    _map_add(lm, 0, poses[0], X, desc, rng)
+    n0 = len(lm.landmarks)
+    off = poses[1] @ se3_exp([0, 0, 0, 0.2, 0, 0])
+    dup = _map_add(lm, 1, poses[1], X, desc, rng, off)
+    assert dup.matched == 0 and dup.created > 0.8 * n0
+    # The copies sit 20 cm off in the world: bring them back as the truth would have them,
+    # so that both copies project onto the same features of the next keyframe.
+    kf1 = lm._keyframes[1.0]
+    ids = kf1.landmark[kf1.landmark >= 0]
+    lm._X[ids] = lm._X[ids] + (poses[1][:3, 3] - off[:3, 3])
+    merged = _map_add(lm, 2, poses[2], X, desc, rng)
+    assert merged.merged > 0.5 * dup.created, (merged.merged, dup.created)
+    assert len(lm.landmarks) <= n0 + dup.created - merged.merged + merged.created
+
+
+def test_points_never_found_again_are_culled_and_redundant_keyframes_leave():
+    """Points whose descriptors changed (never matched again) go after five looks; keyframes
+    standing where others stand, whose landmarks all are seen by three more, leave the map."""
+    poses, X = _scene(n_kf=2, n_pt=300, seed=14)
+    rng = np.random.default_rng(15)
+    desc = rng.integers(0, 256, (len(X), 32), dtype=np.uint8)
+    lm = LocalMap()
+    _map_add(lm, 0, poses[0], X, desc, rng)
+    first = len(lm.landmarks)
+    other = rng.integers(0, 256, desc.shape, dtype=np.uint8)  # the same points, unrecognisable
+    culled = sum(_map_add(lm, k, poses[0], X, other, rng).culled_points for k in range(1, 6))
+    assert culled >= 0.9 * first, (culled, first)
+    lm = LocalMap()
+    culled_kf = sum(_map_add(lm, k, poses[0], X, desc, rng).culled_keyframes for k in range(8))
+    assert culled_kf >= 2 and len(lm) == 8 - culled_kf
+
+
+# -- bundle adjustment with relative-pose priors -------------------------------------------
+
+
+def test_a_prior_alone_places_the_free_pose_where_it_says_with_its_covariance():
+    """No observations: the free pose goes exactly where the prior from the fixed one puts
+    it, and its covariance is the prior's."""
+    T0 = make_pose(so3_exp([0.1, 0.2, -0.1]), [1.0, 0.5, 0.2])
+    T01 = make_pose(so3_exp([0.0, 0.05, 0.0]), [0.2, 0.0, 0.05])
+    cov = np.diag([1e-6] * 3 + [4e-6] * 3)
+    start = np.array([T0, T0 @ T01 @ se3_exp([0.01, 0, 0, 0.03, -0.02, 0])])
+    res = bundle_adjust(
+        start, np.array([True, False]), np.zeros((0, 3)), np.zeros(0, int), np.zeros(0, int),
+        np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.tile([K.fx, K.fy, K.cx,
+        K.cy], (2, 1)), priors=[PosePrior(0, 1, T01, np.linalg.inv(cov))], iterations=10,
+        covariances=True,
+    )  # fmt: skip
+    dt, dr = _pose_error(T0 @ T01, res.poses[1])
+    assert dt < 1e-7 and dr < 1e-8
+    np.testing.assert_allclose(res.covariances[1], cov, rtol=1e-3, atol=1e-12)
+    assert np.all(res.covariances[0] == 0)
+
+
+def test_priors_hold_what_the_points_leave_loose():
+    """Points seen without depth by two close cameras leave the second one's distance along
+    the baseline loose (scale); a relative prior fixes it: the error drops tenfold."""
+    poses, X = _scene(n_kf=2, n_pt=200, seed=16)
+    rng = np.random.default_rng(17)
+    kf, pt, uv, depth = _observe(poses, X, rng, px_noise=1.0)
+    depth[:] = np.nan
+    start = poses.copy()
+    start[1] = poses[1] @ se3_exp([0, 0, 0, 0.03, 0, 0])
+    X0 = X * 1.1
+    args = (
+        start, np.array([True, False]), X0, kf, pt, uv, depth, np.ones(len(kf)),
+        np.full(len(kf), 0.01), np.tile([K.fx, K.fy, K.cx, K.cy], (2, 1)),
+    )  # fmt: skip
+    loose = bundle_adjust(*args, iterations=10)
+    T01 = invert_pose(poses[0]) @ poses[1]
+    prior = PosePrior(0, 1, T01, np.linalg.inv(np.diag([1e-6] * 3 + [1e-6] * 3)))
+    held = bundle_adjust(*args, iterations=10, priors=[prior])
+    e_loose = _pose_error(poses[1], loose.poses[1])[0]
+    e_held = _pose_error(poses[1], held.poses[1])[0]
+    assert e_held < 0.1 * e_loose and e_held < 0.002, (e_loose, e_held)
 
 
 # -- fusing a keyframe's pose from several anchors ---------------------------------------
 
 
 def test_fuse_poses_weighs_by_information_and_gates_outliers():
-    from iloco.odometry.local_map import fuse_poses
+    from iloco.odometry.pose_solvers import fuse_poses
 
     truth = make_pose(so3_exp([0.1, -0.2, 0.05]), [1.0, 2.0, 0.5])
     tight, loose = np.diag([4e-6] * 6), np.diag([1e-4] * 6)  # 2 mm and 1 cm sigmas
