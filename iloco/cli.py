@@ -218,6 +218,21 @@ def _load_slam_config(path: Path | None):
         _fail(f"{path}: {err}")
 
 
+_NO_LOCAL_BA_HELP = "Turn the VO's local map (its bundle adjustment) off, for comparison."
+
+
+def _local_ba(slam_config, off: bool):
+    """``slam_config`` (None: the defaults) with the VO's local BA off when asked."""
+    if not off:
+        return slam_config
+    from dataclasses import replace
+
+    from iloco.config import SlamConfig
+
+    cfg = slam_config or SlamConfig()
+    return cfg.model_copy(update={"vo": replace(cfg.vo, local_ba=False)})
+
+
 def _print_info(summary: dict) -> None:
     from rich.table import Table
 
@@ -426,6 +441,7 @@ def run_command(
         [], "--publish", help="Publish poses for other programs: foxglove, jsonl (or both: a,b)."
     ),
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
+    no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -450,7 +466,7 @@ def run_command(
     from iloco.sources import SourceError
     from iloco.sources.registry import open_source
 
-    slam_config = _load_slam_config(config) or SlamConfig()
+    slam_config = _local_ba(_load_slam_config(config) or SlamConfig(), no_local_ba)
     mode = mode or slam_config.mode
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
@@ -533,6 +549,7 @@ def compare_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", help="YAML overlay of the fused mode's settings."
     ),
+    no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
 ) -> None:
     """Run several modes (IMU only, VO, fused) on the same source and compare their accuracy.
 
@@ -578,7 +595,7 @@ def compare_command(
         not_sim = [s for s in sources if not s.startswith("sim:")]
         if not_sim:
             _fail(f"--seeds is for simulated sources (sim:SCENARIO), not {', '.join(not_sim)}")
-    slam_config = _load_slam_config(config)
+    slam_config = _local_ba(_load_slam_config(config), no_local_ba)
     options = _loader_options(option)
     if seeds is not None and "seed" in options:
         _fail("give the seeds with --seeds or -o seed=N, not both")
@@ -754,6 +771,7 @@ def serve_command(
         [], "--publish", help="Publish poses for other programs: foxglove, jsonl (or both: a,b)."
     ),
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
+    no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
 ) -> None:
     """Receive the iLoco app's streams, run the SLAM on them live, and record each session.
 
@@ -788,7 +806,7 @@ def serve_command(
         _fail("--idle-timeout and --status-interval must be > 0, --min-free-mb >= 0")
     if mode != "record" and mode not in FRONT_ENDS:
         _fail(f"--mode must be record or one of {', '.join(FRONT_ENDS)}, not {mode!r}")
-    slam_config = _load_slam_config(config)
+    slam_config = _local_ba(_load_slam_config(config), no_local_ba)
     make_sinks = _sink_factory(viewer, publish, output_host)
     server_config = ServerConfig(
         host=host,
@@ -898,6 +916,7 @@ def demo_command(
         [], "--publish", help="Publish poses for other programs: foxglove, jsonl (or both: a,b)."
     ),
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
+    no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
 ) -> None:
     """The built-in default job: the whole live phone path, with no phone and no download.
 
@@ -936,6 +955,7 @@ def demo_command(
             mode=mode,
             speed=speed,
             sinks=make_sinks,
+            slam_config=_local_ba(None, no_local_ba),
         )
     except (ValueError, RuntimeError, OSError) as err:
         _fail(str(err))

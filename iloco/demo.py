@@ -27,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from iloco.config import SlamConfig
 from iloco.eval import Evaluation
 from iloco.phone.emulator import Packet, PhoneEmulator, ReplayStats, source_events
 from iloco.phone.server import ServerConfig
@@ -108,6 +109,7 @@ def run_demo(
     sinks: Callable[[], list[Sink]] | None = None,
     sim_options: dict | None = None,
     resolution: tuple[int, int] = DEMO_RESOLUTION,
+    slam_config: SlamConfig | None = None,
 ) -> DemoResult:
     """Simulate (or take from the cache), stream live into the SLAM, score; see the module.
 
@@ -144,7 +146,9 @@ def run_demo(
         status = LiveStatus(live.name.split("(")[-1].rstrip(")"), live, console, say)
         return [status, *(sinks() if sinks is not None else [])]
 
-    runner = LiveRunner(config, mode, make_sinks=make_sinks, reference=truth.reference())
+    runner = LiveRunner(
+        config, mode, slam_config, make_sinks=make_sinks, reference=truth.reference()
+    )
     sent = ReplayStats()
     errors: list[BaseException] = []
 

@@ -78,6 +78,16 @@ def skew_batch(v: FloatArray) -> FloatArray:
     return S
 
 
+def _t(A: FloatArray) -> FloatArray:
+    """Each matrix of a stack transposed."""
+    return np.swapaxes(A, -1, -2)
+
+
+def _mv(A: FloatArray, x: FloatArray) -> FloatArray:
+    """Each matrix of a stack times its vector (batched ``A @ x``)."""
+    return np.matmul(A, x[..., None])[..., 0]
+
+
 def _sum_by(index: IntArray, values: FloatArray, n: int) -> FloatArray:
     """Rows of ``values`` (M, C) summed per ``index`` into (n, C) (bincount: fast)."""
     values = np.asarray(values, float)
@@ -154,7 +164,7 @@ def bundle_adjust(
 
     def residuals(T: FloatArray, X: FloatArray):
         R = T[:, :3, :3][obs_kf]
-        Pc = np.einsum("oji,oj->oi", R, X[obs_pt] - T[:, :3, 3][obs_kf])
+        Pc = _mv(_t(R), X[obs_pt] - T[:, :3, 3][obs_kf])
         z = Pc[:, 2]
         zi = 1.0 / np.where(np.abs(z) > 1e-9, z, 1e-9)
         r_uv = np.stack([fx * Pc[:, 0] * zi + cx, fy * Pc[:, 1] * zi + cy], 1) - uv
@@ -190,16 +200,16 @@ def bundle_adjust(
         Jc = Jproj @ dP  # (O, 3, 6)
         Jp = Jproj @ np.transpose(R, (0, 2, 1))  # (O, 3, 3)
         WJp = W[:, :, None] * Jp
-        Hpp = _sum_by(obs_pt, np.einsum("oki,okj->oij", Jp, WJp).reshape(n_obs, 9), n_pt)
+        Hpp = _sum_by(obs_pt, (_t(Jp) @ WJp).reshape(n_obs, 9), n_pt)
         Hpp = Hpp.reshape(n_pt, 3, 3)
-        bp = _sum_by(obs_pt, np.einsum("oki,ok->oi", WJp, r), n_pt)
+        bp = _sum_by(obs_pt, _mv(_t(WJp), r), n_pt)
         WJc = W[fo][:, :, None] * Jc[fo]
         Hcc = np.zeros((n_free, n_free, 6, 6))
-        diag = _sum_by(f_obs[fo], np.einsum("oki,okj->oij", Jc[fo], WJc).reshape(-1, 36), n_free)
+        diag = _sum_by(f_obs[fo], (_t(Jc[fo]) @ WJc).reshape(-1, 36), n_free)
         Hcc[np.arange(n_free), np.arange(n_free)] = diag.reshape(n_free, 6, 6)
-        bc = _sum_by(f_obs[fo], np.einsum("oki,ok->oi", WJc, r[fo]), n_free)
+        bc = _sum_by(f_obs[fo], _mv(_t(WJc), r[fo]), n_free)
         Hcp = np.zeros((n_obs, 6, 3))
-        Hcp[fo] = np.einsum("oki,okj->oij", WJc, Jp[fo])
+        Hcp[fo] = _t(WJc) @ Jp[fo]
         # Priors: r(delta) ~ r + delta_j - Ad(T_ij^-1) delta_i.
         for p, info, rp, ep in zip(priors, prior_info, r_pr, e_pr, strict=True):
             wI = info * float(_huber_weight(np.array([ep]), prior_huber)[0])
@@ -224,20 +234,20 @@ def bundle_adjust(
         S[idx, idx] += lam * (S[idx, idx] * np.eye(6))
         bS = bc.copy()
         if n_free and n_obs:
-            Y = np.einsum("oij,ojk->oik", Hcp, Hinv[obs_pt])  # (O, 6, 3)
-            blocks = np.einsum("pij,pkj->pik", Y[pair_a], Hcp[pair_b]).reshape(-1, 36)
+            Y = Hcp @ Hinv[obs_pt]  # (O, 6, 3)
+            blocks = (Y[pair_a] @ _t(Hcp[pair_b])).reshape(-1, 36)
             S -= _sum_by(f_obs[pair_a] * n_free + f_obs[pair_b], blocks, n_free * n_free).reshape(
                 n_free, n_free, 6, 6
             )
-            bS -= _sum_by(f_obs[fo], np.einsum("oij,oj->oi", Y[fo], bp[obs_pt[fo]]), n_free)
+            bS -= _sum_by(f_obs[fo], _mv(Y[fo], bp[obs_pt[fo]]), n_free)
         S = S.transpose(0, 2, 1, 3).reshape(6 * n_free, 6 * n_free)
         delta_c = (
             np.linalg.solve(S, -bS.reshape(-1)).reshape(n_free, 6) if n_free else np.zeros((0, 6))
         )
         rhs = bp.copy()
         if n_free and n_obs:
-            rhs += _sum_by(obs_pt[fo], np.einsum("oij,oi->oj", Hcp[fo], delta_c[f_obs[fo]]), n_pt)
-        delta_p = -np.einsum("lij,lj->li", Hinv, rhs)
+            rhs += _sum_by(obs_pt[fo], _mv(_t(Hcp[fo]), delta_c[f_obs[fo]]), n_pt)
+        delta_p = -_mv(Hinv, rhs)
         return delta_c, delta_p, S
 
     res = residuals(poses, points)

@@ -221,7 +221,6 @@ class LocalMap:
         return ids[inside], pred[inside], z[inside]
 
     def _associate(self, kf: _MapKeyframe, descriptors: NDArray[np.uint8]) -> tuple[int, int]:
-        cfg = self.config
         if not self._alive.any() or len(kf.uv) == 0:
             return 0, 0
         ids, pred, z = self._project(kf)
@@ -291,20 +290,18 @@ class LocalMap:
         remap = np.arange(len(self._X))
         remap[drop_ids] = keep_ids
         for other in self._keyframes.values():
-            has = other.landmark >= 0
-            if not has.any():
-                continue
+            has = np.flatnonzero(other.landmark >= 0)
             lm = other.landmark[has]
-            hit = np.isin(lm, drop_ids)
+            target = remap[lm]
+            hit = target != lm
             if not hit.any():
                 continue
-            target = remap[lm[hit]]
             # A keyframe that sees both keeps one observation of the merged landmark.
-            seen = np.isin(target, lm[~hit])
-            idx = np.flatnonzero(has)[hit]
+            seen = np.isin(target[hit], lm[~hit])
+            idx = has[hit]
             other.landmark[idx[seen]] = -1
-            other.landmark[idx[~seen]] = target[~seen]
-            np.add.at(self._n_obs, target[~seen], 1)
+            other.landmark[idx[~seen]] = target[hit][~seen]
+            np.add.at(self._n_obs, target[hit][~seen], 1)
         self._visible[keep_ids] += self._visible[drop_ids]
         self._found[keep_ids] += self._found[drop_ids]
         self._alive[drop_ids] = False

@@ -222,7 +222,8 @@ class LocalMapConfig:
     outlier_chi: float = 4.0
     #: The tracker's relative measurements as priors: their covariance times this.
     prior_scale: float = 1.0
-    iterations: int = 5
+    #: Levenberg-Marquardt iterations (from the tracker's poses it converges in two or three).
+    iterations: int = 3
     #: A landmark takes part once this many keyframes of the problem see it.
     min_observations: int = 2
     #: Point culling: found / visible below ``cull_ratio`` once visible ``cull_visible`` times.
