@@ -52,8 +52,10 @@ class Stats:
                 "composed": self.relative_composed,
                 "imu_only": self.imu_only,
                 "anchors": self.anchors,
-                "local_map": self.map_constraints,
-                "local_map_unmatched": self.map_unmatched,
+            },
+            "local_map_constraints": {
+                "added": self.map_constraints,
+                "keyframes_not_in_graph": self.map_unmatched,
             },
         }
 

@@ -2,6 +2,8 @@
 ends where the serial order ends, its solutions reach what sinks read while the session
 runs, and run.json says when they were applied."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,10 +12,14 @@ from iloco.recording import SessionReader
 from iloco.slam import Slam
 
 
-def _run(path, workers: WorkersConfig, live: bool = False):
+def _run(path, workers: WorkersConfig, live: bool = False, local_ba: bool = False):
+    """A fused run; the VO's local map off unless asked: live, its corrections land when
+    they are in, so the front end's poses (which these tests hold the graph's to) vary."""
     reader = SessionReader(path)
     metadata = {**reader.metadata, "live": True} if live else reader.metadata
-    slam = Slam(SlamConfig(workers=workers), metadata=metadata)
+    cfg = SlamConfig(workers=workers)
+    cfg = cfg.model_copy(update={"vo": replace(cfg.vo, local_ba=local_ba)})
+    slam = Slam(cfg, metadata=metadata)
     solutions_seen = set()
     for event in reader.events():
         slam.process(event)
@@ -51,6 +57,21 @@ def test_the_pose_graph_in_a_process_gives_the_serial_outputs(session, serial, l
     assert stats["results"] >= 2 and not stats["failures"]
     # Solutions were applied while the session ran, not only at its end.
     assert seen - {-1}
+
+
+def test_the_local_map_in_a_process_gives_the_serial_outputs(session):
+    """The VO's local map on a child process, applied two keyframes late, gives the run
+    its serial order gives (every result waited for at its keyframe), and it did work:
+    keyframes adjusted, constraints in the graph."""
+    inline = WorkersConfig(pose_graph="inline", local_map="inline")
+    ref_trajectory, _, ref_summary, _ = _run(session, inline, local_ba=True)
+    trajectory, _, summary, _ = _run(session, WorkersConfig(), local_ba=True)
+    np.testing.assert_array_equal(trajectory.poses, ref_trajectory.poses)
+    local = summary["local_map"]
+    assert local["worker"]["executor"] == "process" and not local["worker"]["failures"]
+    assert local["keyframes"] >= 10 and local["mean_matched"] > 50
+    assert summary["pose_graph_constraints"] >= 5
+    assert ref_summary["local_map"]["keyframes"] == local["keyframes"]
 
 
 def test_deterministic_solutions_come_two_keyframes_late(session):
