@@ -178,6 +178,7 @@ class RgbdOdometry:
             worker = {"executor": "inline", **(local_map_worker or {})}
             self.local_mapping = LocalMapping(self.config.local_map, **worker)
         self._map_measurements: list[MapMeasurement] = []
+        self._refined_points = np.zeros((0, 3))  # the latest refinement's, for a viewer
 
     # -- the Odometry protocol ------------------------------------------------------------
 
@@ -214,8 +215,11 @@ class RgbdOdometry:
         return estimate
 
     def map_points_world(self) -> FloatArray:
-        """The current keyframe's map points (M, 3) in the world frame (empty without a
+        """The local map's refined landmarks of the latest refined keyframe (``local_ba``),
+        else the current keyframe's map points (M, 3) in the world frame (empty without a
         visual keyframe): what a live viewer draws as the local map."""
+        if len(self._refined_points):
+            return self._refined_points.copy()
         kf = self._kf
         if kf is None or not kf.visual:
             return np.zeros((0, 3))
@@ -327,6 +331,7 @@ class RgbdOdometry:
         measurements: tuple[Measurement, ...] = ()
         if self._lost_since is not None or ref is None:
             corrections = mapping.lost()  # a new map: the old one's poses mean nothing here
+            self._refined_points = np.zeros((0, 3))
         elif track is not None and track.covariance is not None:
             scale = self.config.covariance_scale
             tracked = Measurement(ref.t, track.T_kf_from_cur.copy(), track.covariance * scale)
@@ -364,6 +369,7 @@ class RgbdOdometry:
             m.last_T = corr.pose(m.last_t, m.last_T)
         if corr.measurement is not None:
             self._map_measurements.append(corr.measurement)
+        self._refined_points = corr.points
 
     def finish(self) -> None:
         """The stream ended: the local map's last refinements taken (nothing comes after them

@@ -16,7 +16,7 @@ measurement (not the VO's pose of it, which has not yet seen the corrections on 
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
@@ -42,6 +42,8 @@ class MapResult:
     poses: dict[float, FloatArray]
     measurement: tuple[float, FloatArray, FloatArray] | None
     counts: dict[str, float]
+    #: The refined landmarks (M, 3, world) the keyframe observes: what a viewer shows.
+    points: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def orthonormal(T: FloatArray) -> FloatArray:
@@ -87,7 +89,8 @@ class LocalMapTenant:
             "map_landmarks": int(self.map._alive.sum()),
             "map_keyframes": len(self.map),
         }
-        return MapResult(u.t, u.poses, u.measurement, counts)
+        points = self.map.landmarks_seen_by(u.t).astype(np.float32)
+        return MapResult(u.t, u.poses, u.measurement, counts, points)
 
 
 @dataclass
@@ -99,6 +102,7 @@ class Correction:
     C: FloatArray
     poses: dict[float, FloatArray]
     measurement: MapMeasurement | None
+    points: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def pose(self, t: float, T_world: FloatArray) -> FloatArray:
         """Where a keyframe (or frame) at ``t`` placed at ``T_world`` goes."""
@@ -193,7 +197,7 @@ class LocalMapping:
             if r.measurement is not None:
                 ref_t, T_ref_from_cam, cov = r.measurement
                 measurement = MapMeasurement(r.t, ref_t, T_ref_from_cam, cov)
-            corr = Correction(r.t, C, r.poses, measurement)
+            corr = Correction(r.t, C, r.poses, measurement, np.asarray(r.points, float))
             for t in self._poses:
                 self._poses[t] = corr.pose(t, self._poses[t])
             out.append(corr)

@@ -368,3 +368,39 @@ def test_anchors_are_forgotten_after_a_loss(room_loop):
             assert vo._anchors == []
             break
     assert TrackingState.LOST in states and est.info.get("reinitialised"), states
+
+
+def test_the_vo_takes_its_local_maps_refinements_and_hands_on_true_measurements(room_loop):
+    """10 s of the room loop with the local map on (on this thread, two keyframes late):
+    every keyframe went through it, the refinements it handed out measure keyframes against
+    earlier ones as the truth has them (1 cm, 0.5 deg; measured ~3 mm), and the VO with them
+    is as accurate as without (ATE within 10 % + 1 mm of off's)."""
+    from iloco.eval import evaluate
+    from iloco.odometry.rgbd import RgbdOdometry, RgbdVoConfig
+
+    frames, reference = room_loop
+    truth = {round(t, 6): T for t, T in zip(reference.timestamps, reference.poses, strict=True)}
+    ates = {}
+    for on in (True, False):
+        vo = RgbdOdometry(replace(RgbdVoConfig(), local_ba=on))
+        measurements = []
+        for f in frames:
+            est = vo.process(f)
+            if est is not None:
+                measurements += est.map_measurements
+        vo.finish()
+        ates[on] = float(
+            np.sqrt(np.mean(evaluate(reference, vo.trajectory()).ate_translation ** 2))
+        )
+        if on:
+            stats = vo.local_mapping.stats()
+            assert stats["keyframes"] >= len(vo.keyframes) - 1 and stats["mean_matched"] > 100
+            assert len(measurements) >= len(vo.keyframes) // 2
+            for m in measurements:
+                true_rel = invert_pose(truth[round(m.ref_t, 6)]) @ truth[round(m.t, 6)]
+                trans, rot = _pose_error(true_rel, m.T_ref_from_cam)
+                assert trans < 0.01 and rot < np.radians(0.5), (m.t, trans, np.degrees(rot))
+                assert np.all(np.linalg.eigvalsh(m.covariance) > 0)
+            assert len(vo.map_points_world()) > 100  # the viewer's points: the refined ones
+        vo.close()
+    assert ates[True] <= 1.1 * ates[False] + 0.001, ates
