@@ -106,6 +106,12 @@ class SmootherConfig(_Model):
     #: A VO keyframe's measurements against the keyframes before its reference (its anchors)
     #: as factors of their own, so that the smoother's keyframes are not a bare chain.
     vo_anchors: bool = True
+    #: The VO's local map's refinements (a keyframe against a covisible one) as factors too,
+    #: where both keyframes are still in the window (they always go to the pose graph). Off:
+    #: on the 120 s room loop (seed 0) they changed nothing measurable (final ATE 0.56 cm
+    #: against 0.55, online 2.95 against 2.85): the adjustment's priors are the very
+    #: tracking measurements the window already holds, counted twice.
+    vo_local_map: bool = False
     #: The VO's floors: tiny, leaving its covariance as it is (consistent with its errors).
     vo_min_sigma_rotation: float = 1e-4
     vo_min_sigma_translation: float = 1e-4

@@ -129,6 +129,8 @@ class VisualInertialSmoother:
         self._adjoint = self._T_dev_from_cam.AdjointMap()
         self.lag = float(lag)
         self.kernel = kernel
+        #: Further measurements between window keyframes, for the next update: (i, j, factor).
+        self._queued: list[tuple[int, int, gtsam.NonlinearFactor]] = []
         self.compute_covariance = bool(compute_covariance)
         self.initial_from_relative = bool(initial_from_relative)
         self._sigma_bias_gyro = np.zeros(3)
@@ -320,6 +322,13 @@ class VisualInertialSmoother:
                 gtsam.BetweenFactorPose3(X(k), X(i), Z_k, robust_noise(cov_k_dev, self.kernel))
             )
 
+        for a, b, factor in self._queued:  # those that survive this update's marginalisation
+            if (
+                t - self._times.get(a, -np.inf) < self.lag
+                and t - self._times.get(b, -np.inf) < self.lag
+            ):
+                graph.add(factor)
+        self._queued = []
         nav = self._pim.predict(self._nav(prev), self._bias(prev))
         pose = nav.pose()
         if relative is not None and self.initial_from_relative:
@@ -395,6 +404,19 @@ class VisualInertialSmoother:
             )
             T = make_pose(R, p)
         return T, v
+
+    def add_between(
+        self, i: int, j: int, T_refcam_from_cam: ArrayLike, covariance: ArrayLike
+    ) -> bool:
+        """A further measurement of keyframe ``j`` from keyframe ``i`` (camera frames; the
+        local map's refinement), robust, added with the next keyframe's update if both are
+        still in the window then. False when one has already left it."""
+        if not (self._in_window(i) and self._in_window(j)):
+            return False
+        Z_dev, cov_dev = self._to_device(T_refcam_from_cam, covariance)
+        noise = robust_noise(cov_dev, self.kernel)
+        self._queued.append((int(i), int(j), gtsam.BetweenFactorPose3(X(i), X(j), Z_dev, noise)))
+        return True
 
     def relative(self, i: int, j: int) -> tuple[FloatArray, FloatArray]:
         """(``T_i_from_j``, 6x6 covariance) between two keyframes in the window, devices' frames.

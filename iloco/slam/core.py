@@ -300,8 +300,8 @@ class Slam:
     def _add_map_measurements(self, measurements) -> None:
         """The local map's refinements of earlier keyframes (the VO's local BA: a keyframe
         against the most covisible one that stayed fixed, often one seen a lap before) as
-        pose-graph constraints between the keyframes made from those frames; the smoother's
-        chain already holds the tracking they were refined from."""
+        pose-graph constraints between the keyframes made from those frames, and as smoother
+        factors where both are still in its window."""
         Ad = adjoint(self.T_dev_from_cam)
         T_cd = self._T_cam_from_dev
         for m in measurements:
@@ -313,6 +313,9 @@ class Slam:
             cov = self.fusion.floored(m.covariance)
             self.graph.add_constraint(ref.index, kf.index, T_dev, Ad @ cov @ Ad.T)
             self.stats.map_constraints += 1
+            if self.config.smoother.vo_local_map and self.fusing:
+                added = self.smoother.add_between(ref.index, kf.index, m.T_ref_from_cam, cov)
+                self.stats.map_smoother += int(added)
 
     def _new_keyframe(self, index: int, t: float, rec: FrameRecord, T_world_from_dev) -> None:
         """THE place each pose-graph keyframe is made, the start's (0) and every smoother

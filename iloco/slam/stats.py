@@ -31,6 +31,7 @@ class Stats:
     #: those whose keyframes the graph does not hold (the warm-up's, a smoother skip).
     map_constraints: int = 0
     map_unmatched: int = 0
+    map_smoother: int = 0
     per_frame: list = field(default_factory=list)
     imu_ms: deque = field(default_factory=lambda: deque(maxlen=IMU_TIMES_KEPT))
     imu_ms_max: float = 0.0
@@ -56,6 +57,7 @@ class Stats:
             "local_map_constraints": {
                 "added": self.map_constraints,
                 "keyframes_not_in_graph": self.map_unmatched,
+                "also_in_smoother": self.map_smoother,
             },
         }
 

@@ -236,7 +236,7 @@ def test_reference_keyframe_by_time_and_errors() -> None:
         sm.add_keyframe(rec.knots[20])
 
 
-def _chain_with_anchors(with_anchors: bool) -> float:
+def _chain_with_anchors(with_anchors: bool, late: bool = False) -> float:
     """Keyframes at 10 Hz whose chain measurements each carry the same small error, and
     exact measurements from two keyframes back; the IMU (noisy, weakly trusted) barely
     constrains them. Returns the last keyframe's position error (m)."""
@@ -257,9 +257,13 @@ def _chain_with_anchors(with_anchors: bool) -> float:
             j += 1
         chain = invert_pose(T_wd[kf[k - 1]]) @ T_wd[kf[k]] @ step_error
         more = []
-        if with_anchors and k >= 2:
+        if with_anchors and k >= 2 and not late:
             more = [(knots[kf[k - 2]], invert_pose(T_wd[kf[k - 2]]) @ T_wd[kf[k]], cov)]
         state = sm.add_keyframe(knots[kf[k]], (chain, cov), ref_t=knots[kf[k - 1]], more=more)
+        if with_anchors and late and k >= 4:  # keyframe k-2 from k-4, two keyframes late
+            T = invert_pose(T_wd[kf[k - 4]]) @ T_wd[kf[k - 2]]
+            assert sm.add_between(k - 4, k - 2, T, cov)
+    assert not sm.add_between(0, 1, np.eye(4), cov)  # long out of the window
     return float(np.linalg.norm(state.T_world_from_dev[:3, 3] - T_wd[kf[-1]][:3, 3]))
 
 
@@ -269,3 +273,10 @@ def test_anchor_measurements_hold_a_biased_chain() -> None:
     bare, anchored = _chain_with_anchors(False), _chain_with_anchors(True)
     assert bare > 0.1  # 60 steps of 4 mm, bent by the 0.1 deg ones
     assert anchored < 0.4 * bare, (bare, anchored)
+
+
+def test_measurements_between_earlier_keyframes_hold_the_chain_too() -> None:
+    """The same measurements two keyframes late (``add_between``, as the local map's
+    refinements arrive), between keyframes already in the window: they hold it as well."""
+    bare, late = _chain_with_anchors(False), _chain_with_anchors(True, late=True)
+    assert late < 0.4 * bare, (bare, late)
