@@ -391,8 +391,9 @@ class Slam:
         front_finish = getattr(self._front, "finish", None)
         if front_finish is not None:  # the local map's last refinements
             front_finish()
-            if self.fusing:
-                self._add_map_measurements(self._front.take_map_measurements())
+        take = getattr(self._front, "take_map_measurements", None)
+        if take is not None and self.fusing:
+            self._add_map_measurements(take())
         if self.fusing:
             self.feed.flush(final=True)
             self.graph.optimise()
