@@ -311,7 +311,7 @@ class Slam:
                 continue
             T_dev = self.T_dev_from_cam @ m.T_ref_from_cam @ T_cd
             cov = self.fusion.floored(m.covariance)
-            self.graph.add_constraint(ref.index, kf.index, T_dev, Ad @ cov @ Ad.T)
+            self.feed.add_constraint(ref.index, kf.index, T_dev, Ad @ cov @ Ad.T)
             self.stats.map_constraints += 1
             if self.config.smoother.vo_local_map and self.fusing:
                 added = self.smoother.add_between(ref.index, kf.index, m.T_ref_from_cam, cov)

@@ -13,6 +13,9 @@ covariance, for loops' sake, is the smoother's when keyframe ``j`` was new: near
 tree's root it costs ~1 ms, 25 keyframes deep ~6 ms, and it is only larger (safer) for being
 early. The graph is optimised every ``optimise_every`` keyframes.
 
+Further constraints between keyframes (the VO's local map's refinements) wait until the
+odometry reaches both of their keyframes.
+
 The pose graph's keyframes themselves are made by :class:`~iloco.slam.Slam` (one place, as
 each smoother keyframe is made); this feed adds the odometry between them.
 """
@@ -54,6 +57,8 @@ class GraphFeed:
         self._done = 0  # pose-graph odometry added up to this keyframe
         self._smoothed: tuple[int, FloatArray] | None = None  # the last keyframe read so
         self._relative_cov: dict[int, FloatArray] = {}  # j -> cov(j-1, j), until it is used
+        #: Further constraints (the local map's), until odometry reaches both keyframes.
+        self._constraints: list[tuple[int, int, FloatArray, FloatArray]] = []
 
     def keyframe_added(self, index: int) -> None:
         """Keyframe ``index`` is new in the smoother (and the graph): its covariance from the
@@ -63,8 +68,25 @@ class GraphFeed:
             self._relative_cov[index] = sm.relative(index - 1, index)[1]
         self.flush()
 
+    def add_constraint(self, i: int, j: int, T_i_from_j: FloatArray, cov: FloatArray) -> None:
+        """A further constraint between keyframes ``i`` and ``j``, added to the graph once the
+        odometry reaches both: before that, two keyframes joined only to each other would
+        be an island iSAM2 cannot place (an indeterminate system)."""
+        self._constraints.append((int(i), int(j), T_i_from_j, cov))
+        self._add_constraints()
+
+    def _add_constraints(self) -> None:
+        waiting = []
+        for c in self._constraints:
+            if max(c[0], c[1]) <= self._done:
+                self.graph.add_constraint(*c)
+            else:
+                waiting.append(c)
+        self._constraints = waiting
+
     def flush(self, final: bool = False) -> None:
-        """Odometry factors for keyframes old enough (or all, at the end)."""
+        """Odometry factors for keyframes old enough (or all, at the end), and the
+        constraints they reach."""
         cfg = self.config
         kfs = self.keyframes
         newest = kfs[-1].index
@@ -83,6 +105,7 @@ class GraphFeed:
             self.graph.add_odometry(i, j, T_ij, cov)
             self._done = j
             added = True
+        self._add_constraints()
         if added and (final or newest % cfg.optimise_every == 0):
             self.graph.optimise()
 

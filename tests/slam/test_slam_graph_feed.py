@@ -103,3 +103,24 @@ def test_without_the_smoothers_covariance_the_odometry_is_loose():
     sm.lag = 1  # keyframe 2 has left the window: no covariance between 2 and 3
     feed.keyframe_added(3)
     np.testing.assert_array_equal(graph.odometry[-1][3], np.diag([1e-4] * 3 + [1e-3] * 3))
+
+
+def test_constraints_wait_until_the_odometry_reaches_both_keyframes():
+    """A constraint between two keyframes newer than the odometry would join only them: an
+    island iSAM2 cannot place (the long walk failed so). It waits, and then pulls its
+    keyframe toward what it measured."""
+    T_67 = invert_pose(_pose(6)) @ _pose(7) @ make_pose(None, [0.0, 0.002, 0.0])
+    moved = []
+    for constrained in (False, True):
+        feed, sm, graph, _ = _feed(8, delay=2.5)  # odometry up to keyframe 4
+        if constrained:
+            feed.add_constraint(6, 7, T_67, np.eye(6) * 1e-6)
+            feed.add_constraint(2, 3, invert_pose(_pose(2)) @ _pose(3), np.eye(6) * 1e-6)
+            assert graph.num_constraints == 1  # 2-3 joins the graph now, 6-7 waits
+            graph.optimise()
+        feed.flush(final=True)
+        assert graph.num_constraints == (2 if constrained else 0)
+        graph.optimise()
+        T = invert_pose(graph.pose(6)) @ graph.pose(7)
+        moved.append(np.linalg.norm(T[:3, 3] - T_67[:3, 3]))
+    assert moved[1] < 0.7 * moved[0], moved
