@@ -251,6 +251,7 @@ def bundle_adjust(
         return delta_c, delta_p, S
 
     res = residuals(poses, points)
+    lin = None  # the last linearisation: the covariance is read from it
     current = initial = cost(res)
     lam = 1e-3
     done = 0
@@ -286,7 +287,9 @@ def bundle_adjust(
     if covariances:
         cov = np.zeros((n_kf, 6, 6))
         try:
-            S = solve(linearise(poses, res), 0.0)[2]
+            # The last step's linearisation (one step before the end, where the cost had
+            # nearly stopped falling), undamped: no further linearisation for it.
+            S = solve(lin if lin is not None else linearise(poses, res), 0.0)[2]
             Sinv = np.linalg.inv(S)
             for k in np.flatnonzero(free):
                 f = free_index[k]
