@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.geometry import adjoint, invert_pose, se3_exp, se3_log
+from iloco.odometry.bundle_kernels import normal_equations_kernel, schur_kernel
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -155,11 +156,8 @@ def bundle_adjust(
     order = fo[np.argsort(obs_pt[fo], kind="stable")]
     pts_sorted = obs_pt[order]
     counts = np.bincount(pts_sorted, minlength=n_pt)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    reps = counts[pts_sorted]
-    pair_a = np.repeat(order, reps)
-    offs = np.arange(len(pair_a)) - np.repeat(np.cumsum(reps) - reps, reps)
-    pair_b = order[starts[np.repeat(pts_sorted, reps)] + offs]
+    by_point = np.ascontiguousarray(order)
+    point_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     prior_info = [np.asarray(p.information, float) for p in priors]
 
     def residuals(T: FloatArray, X: FloatArray):
@@ -182,34 +180,23 @@ def bundle_adjust(
             pr = _huber_cost(res[8], prior_huber)
         return px + d + pr
 
-    def linearise(T: FloatArray, res):
-        R, Pc, zi, r_uv, r_d, e_px, e_d, r_pr, e_pr = res
+    K_arr = np.ascontiguousarray(np.asarray(intrinsics, float).reshape(n_kf, 4))
+    uv_c = np.ascontiguousarray(uv, dtype=float).reshape(n_obs, 2)
+    f_obs_c = np.ascontiguousarray(f_obs)
+
+    def linearise(T: FloatArray, X: FloatArray, res):
+        _, _, _, _, _, e_px, e_d, r_pr, e_pr = res
         w_px = w_px0 * _huber_weight(e_px, huber)
         w_d = w_d0 * _huber_weight(e_d, huber)
-        W = np.stack([w_px, w_px, w_d], 1)  # (O, 3)
-        r = np.concatenate([r_uv, r_d[:, None]], 1)  # (O, 3)
-        x, y = Pc[:, 0], Pc[:, 1]
-        Jproj = np.zeros((n_obs, 3, 3))
-        Jproj[:, 0, 0] = fx * zi
-        Jproj[:, 0, 2] = -fx * x * zi * zi
-        Jproj[:, 1, 1] = fy * zi
-        Jproj[:, 1, 2] = -fy * y * zi * zi
-        Jproj[:, 2, 2] = 1.0
-        # dPc/d(omega, v) = [skew(Pc), -I] (right perturbation); dPc/dX = R^T.
-        dP = np.concatenate([skew_batch(Pc), -np.broadcast_to(np.eye(3), (n_obs, 3, 3))], 2)
-        Jc = Jproj @ dP  # (O, 3, 6)
-        Jp = Jproj @ np.transpose(R, (0, 2, 1))  # (O, 3, 3)
-        WJp = W[:, :, None] * Jp
-        Hpp = _sum_by(obs_pt, (_t(Jp) @ WJp).reshape(n_obs, 9), n_pt)
-        Hpp = Hpp.reshape(n_pt, 3, 3)
-        bp = _sum_by(obs_pt, _mv(_t(WJp), r), n_pt)
-        WJc = W[fo][:, :, None] * Jc[fo]
+        R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
+        Hpp, bp, diag, bc, Hcp = normal_equations_kernel(
+            R, t, np.ascontiguousarray(X), obs_kf, obs_pt, uv_c, d_obs, has_d, w_px, w_d, K_arr,
+            f_obs_c,
+        )  # fmt: skip
         Hcc = np.zeros((n_free, n_free, 6, 6))
-        diag = _sum_by(f_obs[fo], (_t(Jc[fo]) @ WJc).reshape(-1, 36), n_free)
-        Hcc[np.arange(n_free), np.arange(n_free)] = diag.reshape(n_free, 6, 6)
-        bc = _sum_by(f_obs[fo], _mv(_t(WJc), r[fo]), n_free)
-        Hcp = np.zeros((n_obs, 6, 3))
-        Hcp[fo] = _t(WJc) @ Jp[fo]
+        Hcc[np.arange(n_free), np.arange(n_free)] = diag[:n_free] if len(diag) else 0.0
+        if len(bc) < n_free:  # free poses with no observation
+            bc = np.concatenate([bc, np.zeros((n_free - len(bc), 6))])
         # Priors: r(delta) ~ r + delta_j - Ad(T_ij^-1) delta_i.
         for p, info, rp, ep in zip(priors, prior_info, r_pr, e_pr, strict=True):
             wI = info * float(_huber_weight(np.array([ep]), prior_huber)[0])
@@ -234,12 +221,11 @@ def bundle_adjust(
         S[idx, idx] += lam * (S[idx, idx] * np.eye(6))
         bS = bc.copy()
         if n_free and n_obs:
-            Y = Hcp @ Hinv[obs_pt]  # (O, 6, 3)
-            blocks = (Y[pair_a] @ _t(Hcp[pair_b])).reshape(-1, 36)
-            S -= _sum_by(f_obs[pair_a] * n_free + f_obs[pair_b], blocks, n_free * n_free).reshape(
-                n_free, n_free, 6, 6
+            S_obs, b_obs = schur_kernel(
+                Hinv, bp, Hcp, obs_pt, f_obs_c, by_point, point_start, n_free
             )
-            bS -= _sum_by(f_obs[fo], _mv(Y[fo], bp[obs_pt[fo]]), n_free)
+            S -= S_obs
+            bS -= b_obs
         S = S.transpose(0, 2, 1, 3).reshape(6 * n_free, 6 * n_free)
         delta_c = (
             np.linalg.solve(S, -bS.reshape(-1)).reshape(n_free, 6) if n_free else np.zeros((0, 6))
@@ -257,7 +243,7 @@ def bundle_adjust(
     done = 0
     for _ in range(iterations):
         done += 1
-        lin = linearise(poses, res)
+        lin = linearise(poses, points, res)
         step_small = stuck = False
         while True:
             try:
@@ -289,7 +275,7 @@ def bundle_adjust(
         try:
             # The last step's linearisation (one step before the end, where the cost had
             # nearly stopped falling), undamped: no further linearisation for it.
-            S = solve(lin if lin is not None else linearise(poses, res), 0.0)[2]
+            S = solve(lin if lin is not None else linearise(poses, points, res), 0.0)[2]
             Sinv = np.linalg.inv(S)
             for k in np.flatnonzero(free):
                 f = free_index[k]

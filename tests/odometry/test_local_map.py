@@ -404,3 +404,34 @@ def test_the_vo_takes_its_local_maps_refinements_and_hands_on_true_measurements(
             assert len(vo.map_points_world()) > 100  # the viewer's points: the refined ones
         vo.close()
     assert ates[True] <= 1.1 * ates[False] + 0.001, ates
+
+
+def test_the_compiled_normal_equations_are_the_residuals_derivatives():
+    """One observation's blocks from the compiled kernel against finite differences of its
+    residual (pixels, depth) in the pose (right perturbation) and the point."""
+    from iloco.odometry.bundle_kernels import normal_equations_kernel
+
+    T = make_pose(so3_exp([0.1, -0.2, 0.05]), [0.3, -0.1, 0.2])
+    X = np.array([[0.5, 0.2, 2.5]])
+    uv, depth, w = np.array([[330.0, 175.0]]), np.array([2.3]), np.array([2.0, 5.0])
+    Kv = np.array([[K.fx, K.fy, K.cx, K.cy]])
+
+    def residual(T_, X_):
+        Pc = T_[:3, :3].T @ (X_ - T_[:3, 3])
+        return np.r_[K.fx * Pc[0] / Pc[2] + K.cx - uv[0, 0], K.fy * Pc[1] / Pc[2] + K.cy - uv[0, 1],
+                     Pc[2] - depth[0]]  # fmt: skip
+
+    r0 = residual(T, X[0])
+    eps = 1e-6
+    Jc = np.stack([(residual(T @ se3_exp(eps * e), X[0]) - r0) / eps for e in np.eye(6)], 1)
+    Jp = np.stack([(residual(T, X[0] + eps * e) - r0) / eps for e in np.eye(3)], 1)
+    W = np.diag([w[0], w[0], w[1]])
+    Hpp, bp, Hcc, bc, Hcp = normal_equations_kernel(
+        T[None, :3, :3].copy(), T[None, :3, 3].copy(), X, np.array([0]), np.array([0]), uv,
+        depth, np.array([True]), w[:1], w[1:], Kv, np.array([0]),
+    )  # fmt: skip
+    for got, want in (
+        (Hcc[0], Jc.T @ W @ Jc), (Hpp[0], Jp.T @ W @ Jp), (Hcp[0], Jc.T @ W @ Jp),
+        (bc[0], Jc.T @ W @ r0), (bp[0], Jp.T @ W @ r0),
+    ):  # fmt: skip
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * np.abs(want).max())
