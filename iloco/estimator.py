@@ -137,8 +137,7 @@ class FrontEndEstimator:
         return self.front.trajectory()
 
     def report(self) -> dict:
-        mapping = getattr(self.front, "local_mapping", None)
-        return {} if mapping is None else {"local_map": mapping.stats()}
+        return front_end_report(self.front)
 
     def write_outputs(self, folder: Path) -> None:
         pass
@@ -147,6 +146,12 @@ class FrontEndEstimator:
         close = getattr(self.front, "close", None)
         if close is not None:
             close()
+
+
+def front_end_report(front: object) -> dict:
+    """A front end's own ``report()`` (its part of ``run.json``), or nothing."""
+    report = getattr(front, "report", None)
+    return {} if report is None else report()
 
 
 def as_estimator(odometry: object) -> Estimator:

@@ -70,15 +70,6 @@ def _huber_cost(e: FloatArray, k: float) -> float:
     return float(np.sum(np.where(e <= k, 0.5 * e * e, k * (e - 0.5 * k))))
 
 
-def skew_batch(v: FloatArray) -> FloatArray:
-    """Cross-product matrices (N, 3, 3) of vectors (N, 3): ``skew(a) @ b = a x b``."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
-    return S
-
-
 def _t(A: FloatArray) -> FloatArray:
     """Each matrix of a stack transposed."""
     return np.swapaxes(A, -1, -2)
@@ -161,6 +152,8 @@ def bundle_adjust(
     prior_info = [np.asarray(p.information, float) for p in priors]
 
     def residuals(T: FloatArray, X: FloatArray):
+        """Whitened errors: per observation pixels and depth, per prior its SE(3) error and
+        its norm."""
         R = T[:, :3, :3][obs_kf]
         Pc = _mv(_t(R), X[obs_pt] - T[:, :3, 3][obs_kf])
         z = Pc[:, 2]
@@ -172,12 +165,13 @@ def bundle_adjust(
         e_px = np.where(z <= 1e-6, 1e3, e_px)
         r_pr = prior_errors(T, priors)
         e_pr = np.sqrt(np.maximum([r @ I @ r for r, I in zip(r_pr, prior_info, strict=True)], 0.0))
-        return R, Pc, zi, r_uv, r_d, e_px, e_d, r_pr, np.asarray(e_pr, float).reshape(-1)
+        return e_px, e_d, r_pr, np.asarray(e_pr, float).reshape(-1)
 
     def cost(res) -> float:
-        px, d, pr = _huber_cost(res[5], huber), _huber_cost(res[6], huber), 0.0
-        if len(res[8]):
-            pr = _huber_cost(res[8], prior_huber)
+        e_px, e_d, _, e_pr = res
+        px, d, pr = _huber_cost(e_px, huber), _huber_cost(e_d, huber), 0.0
+        if len(e_pr):
+            pr = _huber_cost(e_pr, prior_huber)
         return px + d + pr
 
     K_arr = np.ascontiguousarray(np.asarray(intrinsics, float).reshape(n_kf, 4))
@@ -185,7 +179,7 @@ def bundle_adjust(
     f_obs_c = np.ascontiguousarray(f_obs)
 
     def linearise(T: FloatArray, X: FloatArray, res):
-        _, _, _, _, _, e_px, e_d, r_pr, e_pr = res
+        e_px, e_d, r_pr, e_pr = res
         w_px = w_px0 * _huber_weight(e_px, huber)
         w_d = w_d0 * _huber_weight(e_d, huber)
         R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
@@ -287,9 +281,10 @@ def bundle_adjust(
 
 
 def _result(poses, points, res, initial, final, iterations) -> BundleResult:
+    e_px, e_d, _, e_pr = res
     return BundleResult(
-        poses, points, res[5], res[6], float(initial), float(final), iterations, chi_prior=res[8]
+        poses, points, e_px, e_d, float(initial), float(final), iterations, chi_prior=e_pr
     )
 
 
-__all__ = ["BundleResult", "PosePrior", "bundle_adjust", "prior_errors", "skew_batch"]
+__all__ = ["BundleResult", "PosePrior", "bundle_adjust", "prior_errors"]

@@ -16,6 +16,27 @@ from iloco.odometry.normals import jit_cached
 
 
 @jit_cached
+def _add_atwb(A, B, w, out):
+    """``out += A^T diag(w) B`` (A: 3 x n, B: 3 x m, out: n x m)."""
+    for i in range(A.shape[1]):
+        for j in range(B.shape[1]):
+            s = 0.0
+            for m in range(3):
+                s += A[m, i] * w[m] * B[m, j]
+            out[i, j] += s
+
+
+@jit_cached
+def _add_atwr(A, w, r, out):
+    """``out += A^T diag(w) r``."""
+    for i in range(A.shape[1]):
+        s = 0.0
+        for m in range(3):
+            s += A[m, i] * w[m] * r[m]
+        out[i] += s
+
+
+@jit_cached
 def normal_equations_kernel(R, t, X, obs_kf, obs_pt, uv, d_obs, has_d, w_px, w_d, K, f_obs):
     """``(Hpp, bp, Hcc_diag, bc, Hcp)``: points' 3x3 blocks and gradients, free poses' 6x6
     diagonal blocks and gradients, and each observation's pose-point block (zero for the
@@ -81,34 +102,14 @@ def normal_equations_kernel(R, t, X, obs_kf, obs_pt, uv, d_obs, has_d, w_px, w_d
             Jp[0, c] = a00 * R[k, c, 0] + a02 * R[k, c, 2]
             Jp[1, c] = a11 * R[k, c, 1] + a12 * R[k, c, 2]
             Jp[2, c] = R[k, c, 2]
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += Jp[m, i] * w[m] * Jp[m, j]
-                Hpp[p, i, j] += s
-            s = 0.0
-            for m in range(3):
-                s += Jp[m, i] * w[m] * r[m]
-            bp[p, i] += s
+        _add_atwb(Jp, Jp, w, Hpp[p])
+        _add_atwr(Jp, w, r, bp[p])
         f = f_obs[o]
         if f < 0:
             continue
-        for i in range(6):
-            for j in range(6):
-                s = 0.0
-                for m in range(3):
-                    s += Jc[m, i] * w[m] * Jc[m, j]
-                Hcc[f, i, j] += s
-            s = 0.0
-            for m in range(3):
-                s += Jc[m, i] * w[m] * r[m]
-            bc[f, i] += s
-            for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += Jc[m, i] * w[m] * Jp[m, j]
-                Hcp[o, i, j] = s
+        _add_atwb(Jc, Jc, w, Hcc[f])
+        _add_atwr(Jc, w, r, bc[f])
+        _add_atwb(Jc, Jp, w, Hcp[o])
     return Hpp, bp, Hcc, bc, Hcp
 
 

@@ -28,12 +28,12 @@ Pure numpy over arrays the map owns: it pickles, so it can run in a worker proce
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.geometry import adjoint, invert_pose, se3_log
+from iloco.geometry import adjoint, invert_pose
 from iloco.odometry.bundle import PosePrior, bundle_adjust
 from iloco.odometry.features import MatchConfig, guided_match
 from iloco.odometry.settings import LocalMapConfig
@@ -79,7 +79,6 @@ class LocalMapUpdate:
     initial_cost: float = 0.0
     final_cost: float = 0.0
     iterations: int = 0
-    stats: dict = field(default_factory=dict)
 
     @property
     def T_world_from_cam(self) -> FloatArray:
@@ -108,6 +107,10 @@ class LocalMap:
         """The live landmarks (L, 3) in the world frame."""
         return self._X[self._alive].copy()
 
+    @property
+    def num_landmarks(self) -> int:
+        return int(self._alive.sum())
+
     def landmarks_seen_by(self, t: float) -> FloatArray:
         """The landmarks (M, 3, world) the keyframe at ``t`` observes (refined), for a viewer."""
         kf = self._keyframes.get(t)
@@ -130,13 +133,6 @@ class LocalMap:
     def keyframe_pose(self, t: float) -> FloatArray | None:
         kf = self._keyframes.get(t)
         return None if kf is None else kf.T_world_from_cam.copy()
-
-    def move(self, T_correction: FloatArray) -> None:
-        """Everything moved by ``T_correction`` on the left (the world re-anchored)."""
-        C = np.asarray(T_correction, float)
-        for kf in self._keyframes.values():
-            kf.T_world_from_cam = C @ kf.T_world_from_cam
-        self._X = self._X @ C[:3, :3].T + C[:3, 3]
 
     # -- a new keyframe -------------------------------------------------------------------
 
@@ -310,16 +306,21 @@ class LocalMap:
 
     # -- refinement -----------------------------------------------------------------------
 
-    def _covisible(self, kf: _MapKeyframe) -> list[tuple[int, float]]:
-        """Other keyframes by the landmarks they share with ``kf``, most first."""
-        mine = np.zeros(len(self._X), bool)
-        mine[kf.landmark[kf.landmark >= 0]] = True
+    def _landmark_mask(self, kfs) -> NDArray[np.bool_]:
+        """Which landmarks the keyframes ``kfs`` observe."""
+        mask = np.zeros(len(self._X), bool)
+        for kf in kfs:
+            mask[kf.landmark[kf.landmark >= 0]] = True
+        return mask
+
+    def _sharing(self, mask: NDArray[np.bool_], exclude) -> list[tuple[int, float]]:
+        """``(count, stamp)`` of the keyframes (but ``exclude``) observing landmarks of
+        ``mask``, most first (newest first among equals)."""
         shared = []
         for t, other in self._keyframes.items():
-            if t == kf.t:
+            if t in exclude:
                 continue
-            lm = other.landmark[other.landmark >= 0]
-            count = int(mine[lm].sum())
+            count = int(mask[other.landmark[other.landmark >= 0]].sum())
             if count:
                 shared.append((count, t))
         shared.sort(key=lambda c: (-c[0], -c[1]))
@@ -328,7 +329,7 @@ class LocalMap:
     def _refine(self, newest: _MapKeyframe) -> LocalMapUpdate:
         cfg = self.config
         update = LocalMapUpdate(newest.t, {newest.t: newest.T_world_from_cam.copy()}, None)
-        covisible = self._covisible(newest)
+        covisible = self._sharing(self._landmark_mask([newest]), {newest.t})
         window_t = [newest.t]
         previous = max((t for t in self._keyframes if t < newest.t), default=None)
         if previous is not None:
@@ -338,20 +339,9 @@ class LocalMap:
                 break
             if count >= cfg.min_shared and t not in window_t:
                 window_t.append(t)
-        in_window = [self._keyframes[t] for t in window_t]
-        lm_window = np.zeros(len(self._X), bool)
-        for kf in in_window:
-            lm_window[kf.landmark[kf.landmark >= 0]] = True
-        lm_window &= self._alive
+        lm_window = self._landmark_mask(self._keyframes[t] for t in window_t) & self._alive
         # Fixed: the other keyframes seeing the window's landmarks, most of them first.
-        seeing = []
-        for t, other in self._keyframes.items():
-            if t in window_t:
-                continue
-            count = int(lm_window[other.landmark[other.landmark >= 0]].sum())
-            if count >= cfg.min_shared:
-                seeing.append((count, t))
-        seeing.sort(key=lambda c: (-c[0], -c[1]))
+        seeing = [c for c in self._sharing(lm_window, set(window_t)) if c[0] >= cfg.min_shared]
         fixed_t = [t for _, t in seeing[: cfg.fixed]]
         problem_t = window_t + fixed_t
         fixed = np.zeros(len(problem_t), bool)
@@ -492,9 +482,4 @@ def _bridge(priors, t):
     return kept
 
 
-def relative_error(T_a: FloatArray, T_b: FloatArray) -> FloatArray:
-    """``log(T_a^-1 T_b)``: for tests and the map's diagnostics."""
-    return se3_log(invert_pose(T_a) @ T_b)
-
-
-__all__ = ["LocalMap", "LocalMapConfig", "LocalMapUpdate", "relative_error"]
+__all__ = ["LocalMap", "LocalMapConfig", "LocalMapUpdate"]

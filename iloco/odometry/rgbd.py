@@ -384,6 +384,11 @@ class RgbdOdometry:
         out, self._map_measurements = tuple(self._map_measurements), []
         return out
 
+    def report(self) -> dict:
+        """What ``run.json`` says of this front end: its local map (cost, window and map
+        sizes, its worker), when it has one."""
+        return {} if self.local_mapping is None else {"local_map": self.local_mapping.stats()}
+
     def close(self) -> None:
         if self.local_mapping is not None:
             self.local_mapping.close()

@@ -86,7 +86,7 @@ class LocalMapTenant:
             "landmarks": u.landmarks,
             "observations": u.observations,
             "iterations": u.iterations,
-            "map_landmarks": int(self.map._alive.sum()),
+            "map_landmarks": self.map.num_landmarks,
             "map_keyframes": len(self.map),
         }
         points = self.map.landmarks_seen_by(u.t).astype(np.float32)
@@ -178,8 +178,8 @@ class LocalMapping:
         return out
 
     def finish(self) -> list[Correction]:
-        out = self._corrections(self.worker.release())
-        return out
+        """The stream ended: every correction still due, and the worker stopped."""
+        return self._corrections(self.worker.release())
 
     def close(self) -> None:
         self.worker.close()

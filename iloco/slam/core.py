@@ -49,6 +49,7 @@ from iloco.backend.imu_params import imu_params_for
 from iloco.backend.pose_graph import PoseGraphTenant
 from iloco.backend.smoother import VisualInertialSmoother
 from iloco.config import KeyframeStoreConfig, SlamConfig, WorkersConfig, for_source
+from iloco.estimator import front_end_report
 from iloco.geometry import R_CAM_FROM_DEV, adjoint, invert_pose, make_pose
 from iloco.keyframes import KeyframeImages, KeyframeStore
 from iloco.odometry.base import Odometry, PoseEstimate, TrackingState
@@ -419,7 +420,7 @@ class Slam:
             "pose_graph_loops": self.graph.num_loops,
             "pose_graph_constraints": self.graph.num_constraints,
             "workers": {"pose_graph": self.graph.worker.stats.as_dict()},
-            **local_map_summary(self._front),
+            **front_end_report(self._front),
         }
 
     def timings(self) -> dict:
@@ -463,13 +464,6 @@ class Slam:
     def __exit__(self, *exc: object) -> None:
         """``with Slam(...) as slam:`` closes it however the block ends."""
         self.close()
-
-
-def local_map_summary(front: object) -> dict:
-    """The front end's local map in ``run.json`` (``local_map``: cost, window and map sizes,
-    its worker), or nothing when it has none."""
-    mapping = getattr(front, "local_mapping", None)
-    return {} if mapping is None else {"local_map": mapping.stats()}
 
 
 def applied(config: WorkersConfig, metadata: dict) -> str:

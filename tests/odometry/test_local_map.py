@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from iloco.geometry import invert_pose, make_pose, se3_exp, se3_log, so3_exp
-from iloco.odometry.bundle import PosePrior, bundle_adjust, skew_batch
+from iloco.odometry.bundle import PosePrior, bundle_adjust
 from iloco.odometry.local_map import LocalMap
 from iloco.odometry.settings import LocalMapConfig
 from iloco.types import Intrinsics
@@ -50,12 +50,6 @@ def _observe(poses, X, rng=None, px_noise=0.0, depth_noise=0.0):
 def _pose_error(A, B):
     E = invert_pose(A) @ B
     return float(np.linalg.norm(E[:3, 3])), float(np.linalg.norm(se3_log(E)[:3]))
-
-
-def test_skew_batch_is_the_cross_product():
-    rng = np.random.default_rng(1)
-    a, b = rng.standard_normal((5, 3)), rng.standard_normal((5, 3))
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", skew_batch(a), b), np.cross(a, b))
 
 
 def test_bundle_adjustment_recovers_perturbed_poses_and_points_exactly():
