@@ -219,6 +219,18 @@ def _load_slam_config(path: Path | None):
 
 
 _NO_LOCAL_BA_HELP = "Turn the VO's local map (its bundle adjustment) off, for comparison."
+_NO_LOOPS_HELP = "Turn loop closing off, for comparison."
+
+
+def _switches(slam_config, no_local_ba: bool, no_loops: bool):
+    """``slam_config`` (None: the defaults) with the local BA and loop closing off when asked."""
+    cfg = _local_ba(slam_config, no_local_ba)
+    if not no_loops:
+        return cfg
+    from iloco.config import SlamConfig
+
+    cfg = cfg or SlamConfig()
+    return cfg.model_copy(update={"loops": cfg.loops.model_copy(update={"enabled": False})})
 
 
 def _local_ba(slam_config, off: bool):
@@ -442,6 +454,7 @@ def run_command(
     ),
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
+    no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -466,7 +479,7 @@ def run_command(
     from iloco.sources import SourceError
     from iloco.sources.registry import open_source
 
-    slam_config = _local_ba(_load_slam_config(config) or SlamConfig(), no_local_ba)
+    slam_config = _switches(_load_slam_config(config) or SlamConfig(), no_local_ba, no_loops)
     mode = mode or slam_config.mode
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
@@ -550,6 +563,7 @@ def compare_command(
         None, "--config", "-c", help="YAML overlay of the fused mode's settings."
     ),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
+    no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
 ) -> None:
     """Run several modes (IMU only, VO, fused) on the same source and compare their accuracy.
 
@@ -595,7 +609,7 @@ def compare_command(
         not_sim = [s for s in sources if not s.startswith("sim:")]
         if not_sim:
             _fail(f"--seeds is for simulated sources (sim:SCENARIO), not {', '.join(not_sim)}")
-    slam_config = _local_ba(_load_slam_config(config), no_local_ba)
+    slam_config = _switches(_load_slam_config(config), no_local_ba, no_loops)
     options = _loader_options(option)
     if seeds is not None and "seed" in options:
         _fail("give the seeds with --seeds or -o seed=N, not both")
@@ -772,6 +786,7 @@ def serve_command(
     ),
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
+    no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
 ) -> None:
     """Receive the iLoco app's streams, run the SLAM on them live, and record each session.
 
@@ -806,7 +821,7 @@ def serve_command(
         _fail("--idle-timeout and --status-interval must be > 0, --min-free-mb >= 0")
     if mode != "record" and mode not in FRONT_ENDS:
         _fail(f"--mode must be record or one of {', '.join(FRONT_ENDS)}, not {mode!r}")
-    slam_config = _local_ba(_load_slam_config(config), no_local_ba)
+    slam_config = _switches(_load_slam_config(config), no_local_ba, no_loops)
     make_sinks = _sink_factory(viewer, publish, output_host)
     server_config = ServerConfig(
         host=host,
@@ -917,6 +932,7 @@ def demo_command(
     ),
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
+    no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
 ) -> None:
     """The built-in default job: the whole live phone path, with no phone and no download.
 
@@ -955,7 +971,7 @@ def demo_command(
             mode=mode,
             speed=speed,
             sinks=make_sinks,
-            slam_config=_local_ba(None, no_local_ba),
+            slam_config=_switches(None, no_local_ba, no_loops),
         )
     except (ValueError, RuntimeError, OSError) as err:
         _fail(str(err))
@@ -1035,6 +1051,53 @@ def report_command(
     except OSError as err:
         _fail(f"cannot write the report: {err}")
     console.print(f"report: {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+vocab_app = typer.Typer(
+    help="The loop closer's vocabulary of binary words (place recognition).",
+    no_args_is_help=True,
+)
+app.add_typer(vocab_app, name="vocab")
+
+
+@vocab_app.command("train")
+def vocab_train_command(
+    out: Path = typer.Option(..., "--out", "-o", help="The vocabulary file to write (.npz)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the views and of the clustering."),
+    branching: int | None = typer.Option(None, "--branching", help="Children per node (k)."),
+    levels: int | None = typer.Option(None, "--levels", help="Depth of the tree (L)."),
+    views: int | None = typer.Option(None, "--views", help="Random views per texture."),
+) -> None:
+    """Train a vocabulary on views of the vocabulary textures (never the test ones).
+
+    The same seed gives the same vocabulary (the same id). The shipped one is
+    `iloco vocab train --seed 0 --out iloco/loop/data/vocabulary.npz`; it takes about a
+    minute.
+
+    **Examples**
+
+    - `iloco vocab train --seed 0 --out vocab.npz`
+    - `iloco vocab train --out small.npz --branching 10 --levels 3 --views 20`
+    """
+    from iloco.loop.train import DEFAULT_VIEWS, train_default
+    from iloco.loop.vocabulary import DEFAULT_BRANCHING, DEFAULT_LEVELS
+
+    k = DEFAULT_BRANCHING if branching is None else branching
+    L = DEFAULT_LEVELS if levels is None else levels
+    n_views = DEFAULT_VIEWS if views is None else views
+    if k < 2 or L < 1 or n_views < 1:
+        _fail("--branching must be at least 2, --levels and --views at least 1")
+    vocab, info = train_default(seed=seed, views=n_views, branching=k, levels=L)
+    try:
+        path = vocab.save(out)
+    except OSError as err:
+        _fail(f"cannot write the vocabulary: {err}")
+    console.print(
+        f"trained in {info['time_s']:.1f} s (ORB {info['features_s']:.1f} s, tree "
+        f"{info['tree_s']:.1f} s): {info['images']} images, {info['descriptors']} descriptors, "
+        f"{info['words']} words (k={k}, L={L})"
+    )
+    console.print(f"vocabulary {vocab.id}: {path} ({path.stat().st_size / 1e6:.2f} MB)")
 
 
 @app.command("doctor")

@@ -160,6 +160,58 @@ class KeyframeStoreConfig(_Model):
     max_width: int = Field(640, ge=0)
 
 
+class LoopClosingConfig(_Model):
+    """Loop closing (:mod:`iloco.loop`): place recognition, verification, the gates a loop
+    passes before it joins the pose graph, and its removal when the optimisation disagrees."""
+
+    #: Off: no loop is looked for (``iloco run --no-loops``).
+    enabled: bool = True
+    #: Where the loop closer runs: "thread" (it reads the keyframe store's pictures in place;
+    #: its hot loops are numba and OpenCV, which release the GIL) or "inline".
+    executor: Literal["thread", "inline"] = "thread"
+    #: Nothing is looked for until the map has this many keyframes with pictures.
+    min_keyframes: int = Field(20, ge=1)
+    #: A candidate is at least this much older (s) than the query (the local map and the
+    #: tracker join what is more recent).
+    min_age_s: float = Field(10.0, ge=0)
+    #: A candidate scores at least this share of what the query scores against its own
+    #: latest keyframes (a revisited place looks about as alike as the view a moment ago).
+    min_score_ratio: float = Field(0.3, ge=0)
+    #: Candidates verified per query (the best groups by accumulated score).
+    max_verified: int = Field(3, ge=1)
+    #: A loop is accepted once this many detections on nearby query keyframes agree.
+    consistent_detections: int = Field(2, ge=1)
+    #: Seconds after a detection within which the confirming ones must come.
+    consistency_window_s: float = Field(2.0, gt=0)
+    #: After a confirmed loop, keyframes this much later (s) are not verified (they enter
+    #: the database): the loop and the local map already join them to the old place.
+    cooldown_s: float = Field(1.0, ge=0)
+    #: Two detections agree when they predict each other's relative pose within this (m, deg).
+    consistency_tolerance: tuple[float, float] = (0.05, 2.0)
+    #: Verification: matched visual inliers, and ICP inlier share of the query's depth points.
+    min_inliers: int = Field(30, ge=6)
+    min_icp_overlap: float = Field(0.3, gt=0, le=1)
+    #: ICP's point-to-plane RMS (m) above which a verified pose is not trusted.
+    max_icp_rmse: float = Field(0.02, gt=0)
+    #: The visual and the ICP pose may differ by at most this (m, deg).
+    max_visual_icp_gap: tuple[float, float] = (0.05, 3.0)
+    #: Chi-square (6 dof) of the loop against the pose graph's prediction, in their summed
+    #: covariance (the odometry chain's between the two keyframes plus the loop's).
+    gate_chi2: float = Field(22.5, gt=0)
+    #: Drift the chain's covariance is widened by, per metre of path between the keyframes
+    #: (m/m, deg/m): the smoother's covariances are its own view of its error.
+    drift_per_metre: tuple[float, float] = (0.01, 0.2)
+    #: Where the world is gravity-aligned, a loop may tilt the query by at most this (deg).
+    max_tilt_deg: float = Field(3.0, ge=0)
+    #: The loop factor's covariance floor (m, deg) and its robust kernel.
+    sigma_floor: tuple[float, float] = (0.01, 0.5)
+    #: After the optimisation a loop whose chi-square (6 dof) stays above this is removed
+    #: (20.1: three sigma).
+    remove_chi2: float = Field(20.1, gt=0)
+    #: Place recognition from depth alone where the frames have no colour.
+    depth_only: bool = True
+
+
 class SourceConfig(_Model):
     """What the run read: the source as given (a path, ``KIND:PATH`` or ``sim:SCENARIO``) and
     its own options, complete where the source knows them all (a ``sim:`` source's
@@ -188,6 +240,7 @@ class SlamConfig(_Model):
     smoother: SmootherConfig = SmootherConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
     keyframes: KeyframeStoreConfig = KeyframeStoreConfig()
+    loops: LoopClosingConfig = LoopClosingConfig()
     workers: WorkersConfig = WorkersConfig()
     #: The RGB-D visual odometry (``mode: vo``, and the fused mode's front end with colour).
     vo: RgbdVoConfig = Field(default_factory=RgbdVoConfig)

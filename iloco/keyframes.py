@@ -291,6 +291,11 @@ class KeyframeStore:
         T = self._pose_of(index) if self._pose_of is not None else None
         return self._keyframes[index].T_world_from_cam_online if T is None else T
 
+    def pose_online(self, index: int) -> FloatArray:
+        """Keyframe ``index``'s ``T_world_from_cam`` when it was made: the odometry's, which
+        later loops do not move (what relative motions between keyframes are read from)."""
+        return self._keyframes[index].T_world_from_cam_online
+
     def frame(self, index: int) -> RgbdFrame:
         """Keyframe ``index``'s pictures, read again."""
         kf = self._keyframes[index]

@@ -32,7 +32,9 @@ class PoseGraph:
     keyframe no factor has reached yet waits (iSAM2 cannot hold an unconstrained pose).
     """
 
-    def __init__(self, prior_sigmas: tuple[float, float] = (1e-4, 1e-4)) -> None:
+    def __init__(
+        self, prior_sigmas: tuple[float, float] = (1e-4, 1e-4), remove_chi2: float | None = 20.1
+    ) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
         params.relinearizeSkip = 10  # a chain needs no relinearising check at every keyframe
@@ -49,6 +51,14 @@ class PoseGraph:
         self.num_constraints = 0
         #: The loop closures' keyframe pairs ``(i, j)``, in the order they came.
         self.loops: list[tuple[int, int]] = []
+        #: Loops the optimisation disagreed with (chi-square above ``remove_chi2`` after an
+        #: update), taken out of the graph again, with their chi-square.
+        self.removed_loops: list[tuple[int, int, float]] = []
+        self._remove_chi2 = remove_chi2
+        # Loops in iSAM2: (i, j, factor index, the Gaussian factor to judge them by).
+        self._active_loops: list[tuple[int, int, int, gtsam.BetweenFactorPose3]] = []
+        # Loops in the pending factors: (position there, i, j, the Gaussian factor).
+        self._pending_loops: list[tuple[int, int, int, gtsam.BetweenFactorPose3]] = []
 
     def __len__(self) -> int:
         return len(self._times)
@@ -86,7 +96,11 @@ class PoseGraph:
         uncertainty of the verification, not a pixel-level one, or pass ``kernel=None`` for
         loops that are verified beyond doubt.
         """
+        position = self._factors.size()
         self._between(i, j, T_i_from_j, robust_noise(covariance, kernel, k))
+        Z = gtsam.Pose3(np.asarray(T_i_from_j, float))
+        judge = gtsam.BetweenFactorPose3(_key(i), _key(j), Z, robust_noise(covariance, None))
+        self._pending_loops.append((position, int(i), int(j), judge))
         self.num_loops += 1
         self.loops.append((int(i), int(j)))
 
@@ -118,12 +132,45 @@ class PoseGraph:
                 self._last_inserted = key
         if self._factors.size() == 0 and values.size() == 0:
             return
-        self._isam.update(self._factors, values)
+        result = self._isam.update(self._factors, values)
+        indices = list(result.getNewFactorsIndices())
+        for position, i, j, judge in self._pending_loops:
+            self._active_loops.append((i, j, int(indices[position]), judge))
+        self._pending_loops = []
         for _ in range(iterations - 1):
             self._isam.update()
         self._factors = gtsam.NonlinearFactorGraph()
         self._pending_keys.clear()
         self._estimate = None  # fetching every pose each update would cost O(keyframes)
+        self._remove_disagreeing_loops(iterations)
+
+    def loop_chi2(self, judge: gtsam.BetweenFactorPose3) -> float:
+        """A loop's chi-square (6 dof) at the current estimate, without its robust kernel."""
+        values = gtsam.Values()
+        for key in judge.keys():
+            values.insert(key, self._isam.calculateEstimatePose3(key))
+        return 2.0 * float(judge.error(values))
+
+    def _remove_disagreeing_loops(self, iterations: int) -> None:
+        """Loops whose residual stays above ``remove_chi2`` after the optimisation come out:
+        the robust kernel only weakens a wrong loop, and a weakened one still bends the map."""
+        if self._remove_chi2 is None or not self._active_loops:
+            return
+        keep, remove = [], []
+        for loop in self._active_loops:
+            chi2 = self.loop_chi2(loop[3])
+            if chi2 > self._remove_chi2:
+                remove.append(loop[2])
+                self.removed_loops.append((loop[0], loop[1], chi2))
+            else:
+                keep.append(loop)
+        if not remove:
+            return
+        self._active_loops = keep
+        self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), remove)
+        for _ in range(iterations - 1):
+            self._isam.update()
+        self._estimate = None
 
     def _correction(self) -> gtsam.Pose3:
         """How far optimising moved the latest keyframe: new guesses are moved alike."""
@@ -174,10 +221,12 @@ class PoseGraphTenant:
     """The pose graph as a back-end worker runs it (:mod:`iloco.workers`): requests in,
     solutions out (:class:`iloco.slam.graph_worker.PoseGraphOnWorker` is its caller's side)."""
 
-    def __init__(self, prior_sigmas: tuple[float, float] = (1e-4, 1e-4)) -> None:
-        self.graph = PoseGraph(prior_sigmas)
+    def __init__(
+        self, prior_sigmas: tuple[float, float] = (1e-4, 1e-4), remove_chi2: float | None = 20.1
+    ) -> None:
+        self.graph = PoseGraph(prior_sigmas, remove_chi2)
 
-    def handle(self, method: str, args: tuple) -> tuple[list[int], FloatArray] | None:
+    def handle(self, method: str, args: tuple) -> tuple | None:
         if method == "optimise":
             self.graph.optimise(*args)
             return self.solution()
@@ -186,9 +235,9 @@ class PoseGraphTenant:
         getattr(self.graph, method)(*args)
         return None
 
-    def solution(self) -> tuple[list[int], FloatArray]:
+    def solution(self) -> tuple[list[int], FloatArray, list[tuple[int, int, float]]]:
         """The keyframes iSAM2 holds and their optimised poses (as :meth:`PoseGraph.pose`
-        reads them)."""
+        reads them), and every loop removed so far."""
         keys = sorted(self.graph.optimised_keys())
         poses = np.array([self.graph.pose(k) for k in keys]).reshape(-1, 4, 4)
-        return keys, poses
+        return keys, poses, list(self.graph.removed_loops)

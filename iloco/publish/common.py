@@ -194,3 +194,27 @@ def jpeg(image: NDArray[np.uint8], max_width: int, quality: int) -> tuple[bytes,
     if not ok:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes(), scale
+
+
+class CorrectionWatch:
+    """The loops' ``T_map_from_odom`` (in a fused estimate's info) as it changes: a robot that
+    follows the poses sees a loop's jump as a jump, published as its own transform."""
+
+    def __init__(self) -> None:
+        self._last: FloatArray | None = None
+        self.changes = 0
+
+    def changed(self, est: PoseEstimate) -> FloatArray | None:
+        """The new correction when ``est`` carries one that differs from the last (else None)."""
+        T = (est.info or {}).get("T_map_from_odom")
+        if T is None:
+            return None
+        T = np.asarray(T, dtype=float)
+        if self._last is not None and np.array_equal(T, self._last):
+            return None
+        if self._last is None and np.allclose(T, np.eye(4)):
+            self._last = T
+            return None
+        self._last = T
+        self.changes += 1
+        return T

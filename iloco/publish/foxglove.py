@@ -8,6 +8,8 @@ topic                         schema                when
 ============================  ====================  ==========================================
 ``/iloco/pose``               ``PoseInFrame``       every pose, frame ``world``
 ``/iloco/tf``                 ``FrameTransform``    every pose: ``world`` -> ``camera``
+``/iloco/map_from_odom``      ``FrameTransform``    when a loop moves the map: ``world`` ->
+                                                    ``odom`` (the correction in the poses)
 ``/iloco/trajectory``         ``PosesInFrame``      the poses so far, every ``trajectory_period_s``
 ``/iloco/image``              ``CompressedImage``   JPEG, every ``image_period_s``, frame camera
 ``/iloco/camera_info``        ``CameraCalibration`` with each image (its downscaled intrinsics)
@@ -29,6 +31,7 @@ import numpy as np
 from iloco.geometry import quat_from_rotation
 from iloco.optional import require
 from iloco.publish.common import (
+    CorrectionWatch,
     LatestWorker,
     Throttle,
     decimate,
@@ -78,6 +81,10 @@ class FoxgloveSink:
         ctx = self.context
         self.pose_channel = channels.PoseInFrameChannel("/iloco/pose", context=ctx)
         self.tf_channel = channels.FrameTransformChannel("/iloco/tf", context=ctx)
+        self.correction_channel = channels.FrameTransformChannel(
+            "/iloco/map_from_odom", context=ctx
+        )
+        self._correction = CorrectionWatch()
         self.trajectory_channel = channels.PosesInFrameChannel("/iloco/trajectory", context=ctx)
         self.image_channel = channels.CompressedImageChannel("/iloco/image", context=ctx)
         self.calibration_channel = channels.CameraCalibrationChannel(
@@ -96,7 +103,7 @@ class FoxgloveSink:
         self._times: list[float] = []
         self._poses: list[np.ndarray] = []  # converted only when someone subscribes
         self.errors = 0
-        self.counts = {"pose": 0, "image": 0, "trajectory": 0, "map": 0}
+        self.counts = {"pose": 0, "image": 0, "trajectory": 0, "map": 0, "map_from_odom": 0}
         log.info("Foxglove WebSocket server on ws://%s:%d", self.host, self.port)
 
     # --- message builders ----------------------------------------------------------------
@@ -124,6 +131,9 @@ class FoxgloveSink:
         if est is not None and (self.imu_rate or estimate_phase(est) != "imu"):
             self._times.append(float(est.t))
             self._poses.append(est.T_world_from_cam)
+            T_fix = self._correction.changed(est)
+            if T_fix is not None:
+                self._publish_correction(est.t, T_fix)
             want_pose, want_tf = self.pose_channel.has_sinks(), self.tf_channel.has_sinks()
             if want_pose or want_tf:
                 position, quat = pose_fields(est.T_world_from_cam)
@@ -155,6 +165,21 @@ class FoxgloveSink:
                     self._publish_image(frame)
                 else:
                     self.worker.submit("image", lambda: self._publish_image(frame))
+
+    def _publish_correction(self, t: float, T: np.ndarray) -> None:
+        """A loop moved the map: ``T_map_from_odom`` as the ``world`` -> ``odom`` transform."""
+        m = self._fg.messages
+        position, quat = pose_fields(T)
+        self.correction_channel.log(
+            m.FrameTransform(
+                timestamp=self._stamp(t),
+                parent_frame_id="world",
+                child_frame_id="odom",
+                translation=m.Vector3(x=position[0], y=position[1], z=position[2]),
+                rotation=m.Quaternion(x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
+            )
+        )
+        self.counts["map_from_odom"] += 1
 
     def _publish_trajectory(self, t: float, poses: np.ndarray | None = None) -> None:
         """The poses so far (or ``poses``, (N, 4, 4)), at most ``max_trajectory_poses``."""

@@ -20,7 +20,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from iloco.publish.common import estimate_phase, pose_fields, world_frame
+from iloco.publish.common import CorrectionWatch, estimate_phase, pose_fields, world_frame
 from iloco.sinks import Finished, Update
 
 log = logging.getLogger("iloco")
@@ -47,6 +47,8 @@ def hello_message(world: str) -> dict:
             "imu": "IMU-rate prediction between camera frames",
             "vo": "a visual or depth front end alone",
         },
+        "map_from_odom": "a line whenever a loop closure moves the map: T_map_from_odom, the "
+        "correction from then on already applied to the poses (a jump in them is this)",
     }
 
 
@@ -289,6 +291,7 @@ class JsonLinesSink:
         self._world: str | None = None
         self.server = JsonLinesServer(host, port, max_lines, hello=self._hello)
         self.poses = 0
+        self._correction = CorrectionWatch()
         log.info("JSON-lines poses on tcp://%s:%d", self.server.host, self.server.port)
 
     def _hello(self) -> dict:
@@ -302,6 +305,11 @@ class JsonLinesSink:
         if world != self._world:  # Slam's warm-up and fused worlds differ: say so in the stream
             self._world = world
             self.server.send(encode_line({"type": "world", "world_frame": world}))
+        T = self._correction.changed(est)
+        if T is not None:
+            position, quat = pose_fields(T)
+            line = {"type": "map_from_odom", "t": float(est.t), "position": position}
+            self.server.send(encode_line({**line, "quaternion_xyzw": quat}))
         msg = pose_message(update, self.poses)
         self.poses += 1
         if msg is not None:

@@ -57,6 +57,10 @@ class SimOptions:
     #: (:data:`iloco.sim.imu.COREMOTION_RESIDUAL`), as a real phone's does; False: an exact
     #: correction (kinder than any phone: the corrected gyro alone then holds heading).
     gyro_residual: bool = True
+    #: Seconds a lap of a closed walk takes (the room scenarios pause and pan to make 60):
+    #: -1 the scenario's own, 0 no pauses (a lap of the room loop then takes ~23 s: quick
+    #: revisits for short loop-closure sessions).
+    lap_time: float = -1.0
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -99,6 +103,12 @@ def _waypoints_for_variant(scene: Scene, variant: int) -> np.ndarray:
     return wp[::-1].copy() if variant % 2 else wp
 
 
+def _lap_time(option: float, scenario_default: float | None) -> float | None:
+    if option < 0:
+        return scenario_default
+    return None if option == 0 else float(option)
+
+
 def plan_session(options: SimOptions) -> SimSession:
     scene_name, motion_scenario, lap_time = SCENARIOS[options.scenario]
     scene = build_scene(scene_name, seed=options.seed, texture_set="test")
@@ -110,7 +120,7 @@ def plan_session(options: SimOptions) -> SimSession:
         waypoints=waypoints,
         closed=scene.closed,
         stationary=options.stationary,
-        lap_time=lap_time if scene.closed else None,
+        lap_time=_lap_time(options.lap_time, lap_time) if scene.closed else None,
     )
     colour_k = default_intrinsics(*options.colour_size)
     depth_k = colour_k.scaled(*options.depth_size)

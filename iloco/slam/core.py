@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,7 @@ from iloco.slam.graph_feed import GraphFeed
 from iloco.slam.graph_worker import PoseGraphOnWorker
 from iloco.slam.gyro_hint import GyroHint
 from iloco.slam.keyframe_fusion import KeyframeFusion
+from iloco.slam.loop_closing import LoopClosing
 from iloco.slam.outputs import FrameLog, trajectory_meta, world_frame
 from iloco.slam.records import TRACKED, FrameRecord
 from iloco.slam.startup import start_state
@@ -127,9 +129,13 @@ class Slam:
         self.log = FrameLog()
         self.init_info: dict = {}
         #: The global pose graph, on a worker beside tracking (:mod:`iloco.slam.graph_worker`).
-        self.graph = PoseGraphOnWorker(_pose_graph_worker(cfg.workers, self.metadata))
+        self.graph = PoseGraphOnWorker(_pose_graph_worker(cfg, self.metadata))
         #: Every pose-graph keyframe of the session (:mod:`iloco.keyframes`).
         self.keyframes = KeyframeStore(self._keyframe_pose, _pictures(cfg.keyframes))
+        #: Loop closing (None when off or no pictures are kept: ``iloco run --no-loops``).
+        self.loops: LoopClosing | None = None
+        if cfg.loops.enabled and self.keyframes.images is not None:
+            self.loops = self._loop_closing()
         #: What sinks may read (:class:`iloco.view.SlamView`).
         self.view = SlamReadModel(self)
         self.fusion = KeyframeFusion(cfg.smoother, self.T_dev_from_cam, self.stats)
@@ -164,6 +170,8 @@ class Slam:
             return None
         self.stats.frames += 1
         self.graph.poll()
+        if self.loops is not None:
+            self.loops.poll()
         clock = {"t": event.t}
         capture = self.timing.capture(event.t)  # once per frame: the clock learns from it
         start, cpu_start = time.perf_counter(), time.thread_time()
@@ -183,7 +191,8 @@ class Slam:
             else:
                 self.timing.refine(event.t)
                 out = self._fuse(FrameRecord(event.t, est, capture, event), clock)
-                self.fusion.restart_live(out.t, out.T_world_from_cam @ self._T_cam_from_dev)
+                T_odom_cam = invert_pose(self.log.T_map_from_odom) @ out.T_world_from_cam
+                self.fusion.restart_live(out.t, T_odom_cam @ self._T_cam_from_dev)
             fused = out.info.get("phase") == "fused"
             self.view.frame_placed(out.T_world_from_cam, est.T_world_from_cam if fused else None)
             clock["back_end_ms"] = 1e3 * (time.perf_counter() - t_back)
@@ -330,6 +339,37 @@ class Slam:
         T_world_cam = T_world_from_dev @ self.T_dev_from_cam
         frame = rec.frame if self.config.keyframes.pictures == "all" else None  # else snapshot's
         self.keyframes.add(index, t, rec.stamp, T_world_cam, frame, est.snapshot, measured_from)
+        if self.loops is not None:
+            self.loops.gravity_aligned = not self.gravity_removed
+            self.loops.keyframe_made(index)
+            self.log.T_map_from_odom = self.loops.T_map_from_odom
+
+    def _loop_closing(self) -> LoopClosing:
+        from iloco.loop.closer import LoopCloser
+
+        cfg = self.config
+        closer = LoopCloser(self.keyframes, cfg.loops, cfg.vo, cfg.icp.icp, up=self._up)
+        return LoopClosing(
+            cfg.loops,
+            cfg.workers,
+            applied(cfg.workers, self.metadata),
+            self.graph,
+            self.keyframes,
+            self._keyframe_odometry_pose,
+            self.T_dev_from_cam,
+            closer,
+        )
+
+    def _up(self) -> FloatArray | None:
+        """The world's up where the IMU gives gravity (None: gravity-removed input, whose
+        world is the first camera's: the depth-only detector estimates its own up)."""
+        if self.gravity_removed is None or self.gravity_removed or not self.fusing:
+            return None
+        return np.array([0.0, 0.0, 1.0])
+
+    def _keyframe_odometry_pose(self, index: int) -> FloatArray:
+        """Keyframe ``index``'s device pose as the smoother had it when it was new."""
+        return self.fusion.keyframes[index].T_world_dev_online
 
     def _keyframe_pose(self, index: int) -> FloatArray | None:
         """Keyframe ``index``'s optimised camera pose (None before the graph holds it)."""
@@ -354,7 +394,7 @@ class Slam:
         T_wd = self.fusion.add_imu(event)
         if T_wd is None:
             return None
-        T_wc = T_wd @ self.T_dev_from_cam
+        T_wc = self.log.T_map_from_odom @ T_wd @ self.T_dev_from_cam
         out = PoseEstimate(event.t, T_wc, TrackingState.OK, info={"phase": "imu"})
         self.stats.add_imu_estimate(1e3 * (time.perf_counter() - start))
         return out
@@ -395,10 +435,14 @@ class Slam:
         take = getattr(self._front, "take_map_measurements", None)
         if take is not None and self.fusing:
             self._add_map_measurements(take())
+        if self.loops is not None:
+            self.loops.finish()
         if self.fusing:
             self.feed.flush(final=True)
             self.graph.optimise()
         self.graph.sync()
+        if self.loops is not None:
+            self.loops.poll()  # the last solution: loops it removed are marked
         self._finished = True
 
     def final_trajectory(self) -> Trajectory:
@@ -418,6 +462,7 @@ class Slam:
             "world_frame": self.world_frame,
             **self.stats.counts(),
             "pose_graph_loops": self.graph.num_loops,
+            "loops": self.loops.report() if self.loops is not None else {"enabled": False},
             "pose_graph_constraints": self.graph.num_constraints,
             "workers": {"pose_graph": self.graph.worker.stats.as_dict()},
             **front_end_report(self._front),
@@ -453,6 +498,8 @@ class Slam:
         """Stop the workers; release the keyframe store's writer (and its temporary
         pictures)."""
         self.graph.close()
+        if self.loops is not None:
+            self.loops.close()
         self.keyframes.close()
         front_close = getattr(self._front, "close", None)
         if front_close is not None:
@@ -474,14 +521,15 @@ def applied(config: WorkersConfig, metadata: dict) -> str:
     return "asap" if metadata.get("live") else "deterministic"
 
 
-def _pose_graph_worker(config: WorkersConfig, metadata: dict) -> BackEndWorker:
+def _pose_graph_worker(config: SlamConfig, metadata: dict) -> BackEndWorker:
+    workers = config.workers
     return BackEndWorker(
         "pose-graph",
-        PoseGraphTenant,
-        executor=config.pose_graph,
-        apply=applied(config, metadata),
-        delay=config.delay_keyframes,
-        deadline_s=config.deadline_s,
+        partial(PoseGraphTenant, remove_chi2=config.loops.remove_chi2),
+        executor=workers.pose_graph,
+        apply=applied(workers, metadata),
+        delay=workers.delay_keyframes,
+        deadline_s=workers.deadline_s,
     )
 
 

@@ -42,6 +42,13 @@ class PoseGraphOnWorker:
         self.loops: list[tuple[int, int]] = []
         #: The keyframe whose optimisation the poses are (-1: none yet).
         self.solution_of = -1
+        #: Solutions applied so far (one more each time the graph may have moved).
+        self.solutions = 0
+        #: Loops the optimisation took out again ``(i, j, chi2)`` (as of the last solution).
+        self.removed_loops: list[tuple[int, int, float]] = []
+        #: The odometry between consecutive keyframes as it went in: ``j -> (T_i_from_j,
+        #: covariance)`` (the loop gate's chain covariance is read from it).
+        self.odometry: dict[int, tuple[FloatArray, FloatArray]] = {}
 
     def __len__(self) -> int:
         return len(self._times)
@@ -58,7 +65,10 @@ class PoseGraphOnWorker:
 
     def add_odometry(self, i: int, j: int, T_i_from_j: ArrayLike, covariance: ArrayLike) -> None:
         self._check(i, j)
-        self.worker.call("add_odometry", int(i), int(j), _copy(T_i_from_j), _copy(covariance))
+        T, cov = _copy(T_i_from_j), _copy(covariance)
+        if int(j) == int(i) + 1:
+            self.odometry[int(j)] = (T, cov)
+        self.worker.call("add_odometry", int(i), int(j), T, cov)
 
     def add_loop(
         self,
@@ -109,11 +119,27 @@ class PoseGraphOnWorker:
 
     def _apply(self, results: list[Result]) -> None:
         for res in results:
-            keys, poses = res.value
+            keys, poses, removed = res.value
             self._optimised.update(zip(keys, poses, strict=True))
             self.solution_of = max(self.solution_of, res.tag)
+            self.removed_loops = list(removed)
+            self.solutions += 1
 
     # --- what the Slam reads -------------------------------------------------------------
+    @property
+    def newest(self) -> int:
+        """The newest keyframe added (-1: none)."""
+        return self._newest
+
+    def is_solved(self, key: int) -> bool:
+        """Whether an applied solution holds keyframe ``key`` (else its pose is the guess)."""
+        return int(key) in self._optimised
+
+    def newest_solved(self, upto: int | None = None) -> int | None:
+        """The newest keyframe an applied solution holds (at most ``upto``)."""
+        keys = [k for k in self._optimised if upto is None or k <= upto]
+        return max(keys) if keys else None
+
     def pose(self, key: int) -> FloatArray:
         """Keyframe ``key``'s pose in the latest applied solution (its initial guess before
         one holds it)."""

@@ -65,6 +65,9 @@ class FrameLog:
     def __init__(self) -> None:
         self.online: list[tuple[float, FloatArray, str]] = []  # t, T_world_cam, phase
         self.fused: list[Fused] = []
+        #: The loops' correction of the emitted poses (device-world on the left): the smoother's
+        #: world moved into the pose graph's (identity until a loop moves the graph).
+        self.T_map_from_odom: FloatArray = np.eye(4)
 
     def emitted(self, t: float, T_world_cam: FloatArray, phase: str) -> None:
         """An estimate emitted for a frame (``phase``: "warmup" or "fused")."""
@@ -91,11 +94,13 @@ class FrameLog:
         (``pose_from``: "fused" or "imu prediction"); emitted unless ``replay`` (the warm-up's
         frames, whose front-end poses were emitted)."""
         self.fused.append(Fused(rec.capture, keyframe, T_world_cam))
+        T_map_cam = self.T_map_from_odom @ T_world_cam
         if not replay:
-            self.emitted(t, T_world_cam, "fused")
+            self.emitted(t, T_map_cam, "fused")
         state = rec.estimate.state
         info = {"phase": "fused", "pose_from": pose_from, "front_end_state": state.value}
-        return PoseEstimate(t, T_world_cam, state, keyframe=is_keyframe, info=info)
+        info["T_map_from_odom"] = self.T_map_from_odom
+        return PoseEstimate(t, T_map_cam, state, keyframe=is_keyframe, info=info)
 
     def online_trajectory(
         self, T_world_from_fe: FloatArray, start_s: float | None, fixed_s: float, meta: dict

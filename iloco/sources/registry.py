@@ -3,7 +3,8 @@
 ``open_source("path")`` detects the kind; ``open_source("kind:path")`` forces it (kinds:
 see :data:`KINDS`); ``open_source("sim:room-loop", duration=10)`` simulates (and caches) a
 session. Options (e.g. ``imu="fused"`` for ios_logger, intrinsics for plain RGB-D
-folders) go to the loader's constructor.
+folders) go to the loader's constructor; ``colour=false``, taken by every source, drops the
+colour (:mod:`iloco.sources.without_colour`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import inspect
 from pathlib import Path
 
 from iloco.sources.base import Source, SourceError
+from iloco.sources.without_colour import WithoutColour, colour_option
 
 #: kind -> (module, class, what its folder holds), in the order detection tries them.
 KINDS: dict[str, tuple[str, str, str]] = {
@@ -72,11 +74,16 @@ def resolved_options(path_or_spec: str | Path, **options) -> dict:
     """The options a source was opened with, as a run's config.yaml records them: every
     simulator option of a ``sim:`` source (defaults included), else those given."""
     kind, _, rest = str(path_or_spec).partition(":")
+    colour = colour_option(options.pop("colour", True))
     if kind == "sim":
         from iloco.sources.sim import resolved_sim_options
 
-        return resolved_sim_options(rest or "room-loop", **options)
-    return dict(options)
+        resolved = resolved_sim_options(rest or "room-loop", **options)
+    else:
+        resolved = dict(options)
+    if not colour:
+        resolved["colour"] = False
+    return resolved
 
 
 def open_source(path_or_spec: str | Path, **options) -> Source:
@@ -86,7 +93,11 @@ def open_source(path_or_spec: str | Path, **options) -> Source:
     run of it, however it was started (``iloco compare``, code), writes a ``config.yaml``
     that opens it again the same way.
     """
+    colour = options.pop("colour", True)
     source = _open(path_or_spec, **options)
+    if not colour_option(colour):
+        source = WithoutColour(source)
+        options["colour"] = False
     try:
         source.opened_as = (str(path_or_spec), resolved_options(path_or_spec, **options))
     except AttributeError:  # a source that takes no attributes: runs name it only

@@ -31,7 +31,7 @@ def cache_dir() -> Path:
 
 #: Options added after sessions were first cached, at the value that draws what was drawn
 #: before them: left out of the key at that value, so that those sessions stay valid.
-_LATER_OPTIONS = {"gyro_residual": False}
+_LATER_OPTIONS = {"gyro_residual": False, "lap_time": -1.0}
 #: How a yes/no option may be written on the command line.
 _BOOLEAN_WORDS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
 

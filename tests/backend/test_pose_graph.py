@@ -18,11 +18,13 @@ SIGMA_LOOP = 0.005
 DRIFT = 0.01  # m of x added to every odometry step
 
 
-def _out_and_back(drift: float) -> tuple[PoseGraph, np.ndarray]:
+def _out_and_back(
+    drift: float, remove_chi2: float | None = 20.1
+) -> tuple[PoseGraph, np.ndarray]:
     """5 m out along x and 5 m back, identity rotations; measured steps drift by ``drift``."""
     steps = np.array([1.0] * (N // 2) + [-1.0] * (N // 2))
     measured = steps + drift
-    graph = PoseGraph()
+    graph = PoseGraph(remove_chi2=remove_chi2)
     x = np.concatenate([[0.0], np.cumsum(measured)])
     for k in range(N + 1):
         graph.add_keyframe(k, float(k), make_pose(t=[x[k], 0.0, 0.0]))
@@ -58,11 +60,30 @@ def test_a_wrong_loop_with_a_robust_kernel_bends_nothing_much() -> None:
     graph.optimise()
     moved = np.linalg.norm(graph.trajectory().positions - before, axis=1)
     assert moved.max() < 0.01
-    plain, _ = _out_and_back(0.0)
+    plain, _ = _out_and_back(0.0, remove_chi2=None)
     plain.add_loop(N, 0, wrong, pose_covariance(1e-3, SIGMA_LOOP), kernel=None)
     plain.optimise()
     bent = np.linalg.norm(plain.trajectory().positions - before, axis=1)
-    assert bent.max() > 0.5  # the same loop without the kernel folds the path
+    assert bent.max() > 0.5  # the same loop without the kernel (nor removal) folds the path
+
+
+def test_a_loop_the_optimisation_disagrees_with_is_removed_again() -> None:
+    """Without a kernel a wrong loop folds the path; its residual stays far above three
+    sigma, so it comes out again and the path is as before; a true loop stays."""
+    graph, _ = _out_and_back(0.0)
+    before = graph.trajectory().positions
+    wrong = make_pose(t=[2.0, 0.5, 0.0])
+    graph.add_loop(N, 0, wrong, pose_covariance(1e-3, SIGMA_LOOP), kernel=None)
+    graph.optimise()
+    assert [(i, j) for i, j, _ in graph.removed_loops] == [(N, 0)]
+    assert graph.removed_loops[0][2] > 20.1
+    moved = np.linalg.norm(graph.trajectory().positions - before, axis=1)
+    assert moved.max() < 1e-6
+    kept, _ = _out_and_back(DRIFT)
+    kept.add_loop(N, 0, np.eye(4), pose_covariance(1e-5, SIGMA_LOOP), kernel=None)
+    kept.optimise()
+    assert kept.removed_loops == []
+    assert abs(kept.trajectory().positions[-1, 0]) < 0.1 * N * DRIFT
 
 
 def test_keyframes_wait_for_a_factor_and_errors_are_clear() -> None:

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from sink_helpers import FakeOdometry, FakeView, events, pose_at, run_session
 
-from iloco.geometry import quat_from_rotation
+from iloco.geometry import make_pose, quat_from_rotation, so3_exp
 from iloco.publish.jsonlines import JsonLinesServer, JsonLinesSink, encode_line
-from iloco.sinks import SinkGroup, Update
+from iloco.sinks import Finished, SinkGroup, Update
+from iloco.types import Trajectory
 
 
 def _wait(predicate, timeout: float = 5.0) -> None:
@@ -163,3 +164,45 @@ def test_the_server_binds_loopback_by_default_and_close_is_prompt():
     assert not thread.is_alive()
     with pytest.raises(OSError):
         _connect(server.port).recv(1)
+
+
+def test_a_loops_correction_comes_as_its_own_line_when_it_changes():
+    """The online poses jump when a loop moves the map: the jump's transform is announced
+    once, before the first pose it is in, never repeated."""
+    from iloco.odometry.base import PoseEstimate, TrackingState
+
+    sink = JsonLinesSink(port=0)
+    client = _connect(sink.server.port)
+    _wait(lambda: sink.server.client_count == 1)
+    odometry = FakeOdometry()
+    fix = make_pose(so3_exp([0.0, 0.0, 0.1]), [0.05, -0.02, 0.0])
+    corrections = [np.eye(4)] * 3 + [fix] * 3
+    empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+    for i, T_fix in enumerate(corrections):
+        est = PoseEstimate(
+            0.1 * i,
+            pose_at(0.1 * i),
+            TrackingState.OK,
+            info={"phase": "fused", "T_map_from_odom": T_fix},
+        )
+        sink.update(Update(None, est, FakeView(odometry)))
+    sink.finish(Finished(online=empty, final=empty, reference=None, summary={}))
+    lines = _read_lines(client)
+    client.close()
+    kinds = [m["type"] for m in lines]
+    assert kinds == [
+        "hello",
+        "world",
+        "pose",
+        "pose",
+        "pose",
+        "map_from_odom",
+        "pose",
+        "pose",
+        "pose",
+        "end",
+    ]
+    line = lines[5]
+    assert line["t"] == pytest.approx(0.3)
+    np.testing.assert_allclose(line["position"], fix[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(line["quaternion_xyzw"], quat_from_rotation(fix[:3, :3]), atol=1e-12)

@@ -45,3 +45,28 @@ def test_mcap_opens_as_session_reader(tmp_path):
         w.write_imu(1.0, [0, 0, 0], [0, 0, 9.8])
     src = open_source(path)
     assert isinstance(src, SessionReader) and isinstance(src, Source)
+
+
+def test_colour_false_drops_the_colour_of_any_source_and_is_recorded(simulated):
+    """``-o colour=false``: the same depth and IMU, no colour, and the option in what a run
+    records (so its config.yaml opens it the same way); a bad word is a clear error."""
+    import numpy as np
+
+    from iloco.types import ImuSample, RgbdFrame
+
+    path = simulated("room-loop", duration=0.5)
+    plain = list(open_source(path).events())
+    src = open_source(path, colour="false")
+    events = list(src.events())
+    frames = [e for e in events if isinstance(e, RgbdFrame)]
+    before = [e for e in plain if isinstance(e, RgbdFrame)]
+    assert len(frames) == len(before) > 10 and all(f.colour is None for f in frames)
+    assert all(f.colour is not None for f in before)
+    assert [e.t for e in events] == [e.t for e in plain]
+    assert sum(isinstance(e, ImuSample) for e in events) > 10
+    np.testing.assert_array_equal(frames[3].depth, before[3].depth)
+    assert frames[0].intrinsics == before[0].depth_intrinsics  # the depth's own now
+    assert src.metadata["colour_dropped"] is True
+    assert src.opened_as == (str(path), {"colour": False})
+    with pytest.raises(SourceError, match="colour must be true or false"):
+        open_source(path, colour="maybe")

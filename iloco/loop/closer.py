@@ -1,0 +1,309 @@
+"""The loop closer: keyframes in, verified and confirmed loops out (a worker's tenant).
+
+For every keyframe with pictures, in order:
+
+1. **place recognition**: with features, a bag of binary words (:mod:`iloco.loop.vocabulary`)
+   queried in an inverted index (:mod:`iloco.loop.database`) for keyframes that are neither
+   covisible with it nor younger than ``min_age_s``, kept as ORB-SLAM3 keeps them (sharing more
+   than 0.8x the best candidate's words, scoring at least ``min_score_ratio`` of what its
+   own neighbours score, scores summed over each candidate's neighbours, the best groups
+   first); without colour, density images of the depth (:mod:`iloco.loop.geometric`);
+2. **verification** (:mod:`iloco.loop.verify`): vision, then depth ICP, up to
+   ``max_verified`` candidates, the first that passes wins;
+3. **consistency**: a detection is confirmed when ``consistent_detections`` detections on
+   query keyframes at most ``consistency_window_s`` apart agree: the odometry between the
+   queries and between the matches carries one loop's relative pose onto the other's within
+   ``consistency_tolerance``. Then every detection of the chain is handed out, and the next
+   ``cooldown_s`` are not verified (the loop and the local map join them to the old place).
+
+Nothing here knows the pose graph: whether a loop fits it (chi-square, tilt) is judged where
+the graph is (:class:`iloco.slam.loop_closing.LoopClosing`). The closer reads the keyframe
+store in place (features in memory, pictures from disk), so a request is a keyframe index.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from iloco.config import LoopClosingConfig
+from iloco.geometry import invert_pose
+from iloco.keyframes import Keyframe, KeyframeStore
+from iloco.loop.verify import VerifiedLoop, verify_depth, verify_visual
+from iloco.odometry.pose_solvers import relative_motion
+from iloco.odometry.settings import IcpConfig, RgbdVoConfig
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger("iloco.loop")
+
+
+@dataclass
+class CloserStats:
+    """What the closer did, for ``run.json``."""
+
+    keyframes: int = 0
+    queries: int = 0
+    candidates: int = 0
+    verified: int = 0
+    confirmed: int = 0
+    unconfirmed: int = 0
+    rejections: dict[str, int] = field(default_factory=dict)
+    query_ms: list[float] = field(default_factory=list)
+    verify_ms: list[float] = field(default_factory=list)
+
+    def reject(self, why: str) -> None:
+        key = why.split(" (")[0].split(":")[0] if why else "unknown"
+        self.rejections[key] = self.rejections.get(key, 0) + 1
+
+    def as_dict(self) -> dict:
+        def median(v: list[float]) -> float | None:
+            return float(np.median(v)) if v else None
+
+        return {
+            "keyframes": self.keyframes,
+            "queries": self.queries,
+            "candidates": self.candidates,
+            "verified": self.verified,
+            "confirmed": self.confirmed,
+            "unconfirmed": self.unconfirmed,
+            "rejections": dict(self.rejections),
+            "query_ms_median": median(self.query_ms),
+            "query_ms_p95": float(np.percentile(self.query_ms, 95)) if self.query_ms else None,
+            "verify_ms_median": median(self.verify_ms),
+        }
+
+
+class LoopCloser:
+    """Loops for the keyframes of ``store`` (see the module docstring).
+
+    ``up``: the world's up where it is gravity-aligned, or a callable giving it when first
+    needed (None: the depth-only detector estimates its own).
+    """
+
+    def __init__(
+        self,
+        store: KeyframeStore,
+        config: LoopClosingConfig,
+        vo: RgbdVoConfig,
+        icp: IcpConfig,
+        up: FloatArray | Callable[[], FloatArray | None] | None = None,
+    ) -> None:
+        from iloco.loop.database import BowDatabase
+        from iloco.loop.vocabulary import VocabularyError, default_vocabulary
+
+        self.store = store
+        self.config = config
+        self.vo = vo
+        self.icp = icp
+        self.up = up
+        #: The vocabulary (None: it could not be read, and vision finds no loops; said in
+        #: the report).
+        self.vocabulary = None
+        self.vocabulary_error: str | None = None
+        try:
+            self.vocabulary = default_vocabulary()
+        except VocabularyError as err:
+            self.vocabulary_error = str(err)
+            log.error("loop closing: no vocabulary (%s): loops from vision are off", err)
+        self.database = BowDatabase()
+        self._bows: dict[int, object] = {}
+        self._visual: list[int] = []  # keyframes in the database, in order
+        self._places = None  # the depth-only detector, made for the first keyframe without features
+        self._pending: list[VerifiedLoop] = []  # detections waiting for confirmation
+        self._confirmed_queries: set[int] = set()
+        self._last_confirmed_t = -np.inf
+        self.stats = CloserStats()
+
+    def handle(self, method: str, args: tuple):
+        if method == "keyframe":
+            return self.keyframe(*args)
+        if method == "report":
+            return self.report()
+        raise ValueError(f"the loop closer has no request {method!r}")
+
+    def report(self) -> dict:
+        out = self.stats.as_dict()
+        out["vocabulary"] = getattr(self.vocabulary, "id", None)
+        if self.vocabulary_error:
+            out["vocabulary_error"] = self.vocabulary_error
+        if self._places is not None:
+            out["depth_places"] = self._places.info
+        return out
+
+    # --- one keyframe ----------------------------------------------------------------------
+    def keyframe(self, index: int) -> list[VerifiedLoop]:
+        """Keyframe ``index`` is in the store: the loops confirmed by it (often none)."""
+        kf = self.store[index]
+        if not kf.has_images:
+            return []
+        self.stats.keyframes += 1
+        frame = self.store.frame(index)
+        found: VerifiedLoop | None = None
+        if kf.has_features:
+            if self.vocabulary is not None:
+                found = self._visual_loop(kf, frame)
+        elif self.config.depth_only and frame.depth is not None:
+            found = self._depth_loop(kf, frame)
+        self._expire(index)
+        if found is None:
+            return []
+        return self._confirm(found)
+
+    def _visual_loop(self, kf: Keyframe, frame) -> VerifiedLoop | None:
+        cfg = self.config
+        t0 = time.perf_counter()
+        bow = self.vocabulary.transform(kf.descriptors)
+        candidates = self._candidates(kf, bow)
+        self.database.add(kf.index, bow)
+        self._bows[kf.index] = bow
+        self._visual.append(kf.index)
+        self.stats.query_ms.append(1e3 * (time.perf_counter() - t0))
+        if kf.t - self._last_confirmed_t < cfg.cooldown_s:
+            return None
+        for match in candidates[: cfg.max_verified]:
+            self.stats.candidates += 1
+            t1 = time.perf_counter()
+            other = self.store[match]
+            loop, why = verify_visual(
+                kf, frame, other, self.store.frame(match), cfg, self.vo, self.icp
+            )
+            self.stats.verify_ms.append(1e3 * (time.perf_counter() - t1))
+            if loop is not None:
+                self.stats.verified += 1
+                return loop
+            self.stats.reject(why)
+        return None
+
+    def _candidates(self, kf: Keyframe, bow) -> list[int]:
+        """Keyframes that may show the same place, best first (ORB-SLAM3's selection)."""
+        cfg = self.config
+        if len(self._visual) < cfg.min_keyframes:
+            return []
+        self.stats.queries += 1
+        t_max = kf.t - cfg.min_age_s
+        excluded = set(kf.covisible)
+
+        def exclude(entry: int) -> bool:
+            return entry in excluded or self.store[entry].t > t_max
+
+        matches = self.database.query(bow, max_results=50, exclude=exclude)
+        if not matches:
+            return []
+        expected = self._neighbour_score(bow)
+        best_shared = max(m.shared_words for m in matches)
+        kept = {
+            m.entry: m.score
+            for m in matches
+            if m.shared_words > 0.8 * best_shared and m.score >= cfg.min_score_ratio * expected
+        }
+        if not kept:
+            return []
+        # Scores summed over each candidate's neighbours (the keyframes just before and after
+        # it: what it is covisible with); the best of each group represents it.
+        groups = []
+        for entry in kept:
+            group = [e for e in kept if abs(e - entry) <= 2]
+            total = sum(kept[e] for e in group)
+            best = max(group, key=kept.get)
+            groups.append((total, best))
+        top = max(total for total, _ in groups)
+        out: list[int] = []
+        for total, best in sorted(groups, reverse=True):
+            if total >= 0.75 * top and best not in out:
+                out.append(best)
+        return out
+
+    def _neighbour_score(self, bow) -> float:
+        """What the query scores against its own latest keyframes: a place revisited should
+        look about as alike as the view a moment ago."""
+        recent = self._visual[-3:]
+        if not recent:
+            return 0.0
+        return float(max(self.database.score(bow, self._bows[e]) for e in recent))
+
+    def _depth_loop(self, kf: Keyframe, frame) -> VerifiedLoop | None:
+        from iloco.loop.geometric import DepthPlaceRecognizer
+
+        cfg = self.config
+        if self._places is None:
+            up = self.up() if callable(self.up) else self.up
+            self._places = DepthPlaceRecognizer(up=up)
+        t0 = time.perf_counter()
+        t_max = kf.t - cfg.min_age_s
+        enough = len(self.store) >= cfg.min_keyframes
+        candidates = self._places.add_keyframe(
+            kf.index,
+            kf.T_world_from_cam_online,
+            frame.depth,
+            frame.depth_intrinsics,
+            frame.confidence,
+            eligible=lambda i: enough and self.store[i].t <= t_max,
+        )
+        self.stats.query_ms.append(1e3 * (time.perf_counter() - t0))
+        if candidates:
+            self.stats.queries += 1
+        if kf.t - self._last_confirmed_t < cfg.cooldown_s:
+            return None
+        for cand in candidates[: cfg.max_verified]:
+            self.stats.candidates += 1
+            t1 = time.perf_counter()
+            query, match = self.store[cand.query_index], self.store[cand.match_index]
+            qframe = frame if query.index == kf.index else self.store.frame(query.index)
+            mframe = self.store.frame(match.index)
+            loop, why = verify_depth(
+                query, qframe, match, mframe, cand.T_match_from_query, cfg, self.icp
+            )
+            self.stats.verify_ms.append(1e3 * (time.perf_counter() - t1))
+            if loop is not None:
+                self.stats.verified += 1
+                return loop
+            self.stats.reject(why)
+        return None
+
+    # --- consistency -----------------------------------------------------------------------
+    def _confirm(self, loop: VerifiedLoop) -> list[VerifiedLoop]:
+        """Add ``loop`` to the pending detections; the chain it completes, if it does."""
+        cfg = self.config
+        agreeing = [p for p in self._pending if self._agree(p, loop)]
+        self._pending.append(loop)
+        if len(agreeing) + 1 < cfg.consistent_detections:
+            return []
+        chain = [*agreeing, loop]
+        out = [p for p in chain if p.query not in self._confirmed_queries]
+        for p in out:
+            self._confirmed_queries.add(p.query)
+        self._pending = [p for p in self._pending if p not in chain]
+        # The confirmed chain's latest stays: the next detections may lean on it.
+        self._pending.append(loop)
+        self.stats.confirmed += len(out)
+        self._last_confirmed_t = max(self._last_confirmed_t, self.store[loop.query].t)
+        return out
+
+    def _agree(self, a: VerifiedLoop, b: VerifiedLoop) -> bool:
+        """Whether two detections tell one story: the odometry between their queries and
+        between their matches carries ``a``'s relative pose onto ``b``'s."""
+        dt_s = self.store[b.query].t - self.store[a.query].t
+        if b.query == a.query or dt_s > self.config.consistency_window_s:
+            return False
+        pose = self.store.pose_online
+        T_ma_mb = invert_pose(pose(a.match)) @ pose(b.match)
+        T_qa_qb = invert_pose(pose(a.query)) @ pose(b.query)
+        predicted = invert_pose(T_ma_mb) @ a.T_match_from_query @ T_qa_qb
+        dt, dr = relative_motion(predicted, b.T_match_from_query)
+        tol_m, tol_deg = self.config.consistency_tolerance
+        return dt <= tol_m and np.degrees(dr) <= tol_deg
+
+    def _expire(self, index: int) -> None:
+        t = self.store[index].t
+        keep = []
+        for p in self._pending:
+            if t - self.store[p.query].t <= self.config.consistency_window_s:
+                keep.append(p)
+            elif p.query not in self._confirmed_queries:
+                self.stats.unconfirmed += 1
+        self._pending = keep
