@@ -73,6 +73,17 @@ class Keyframe:
         return int(sum(a.nbytes for a in arrays))
 
 
+@dataclass(frozen=True)
+class GraphMoved:
+    """The pose graph moved after a loop: from the solution of keyframe ``solution_of`` on,
+    the keyframes' poses (:meth:`KeyframeStore.pose`) are new; ``loops``: accepted so far;
+    ``max_shift_m``: the largest move of a keyframe position."""
+
+    solution_of: int
+    loops: int
+    max_shift_m: float
+
+
 class KeyframeImages:
     """Keyframes' pictures on disk, written by a worker thread, read back on demand.
 
@@ -233,6 +244,10 @@ class KeyframeStore:
         self.images = images
         self._keyframes: list[Keyframe] = []
         self._by_stamp: dict[float, int] = {}
+        #: "graph moved" events (a loop moved the pose graph, so every :meth:`pose` may have
+        #: changed), in order: what the dense map follows.
+        self.moves: list[GraphMoved] = []
+        self._listeners: list[Callable[[GraphMoved], None]] = []
 
     def __len__(self) -> int:
         return len(self._keyframes)
@@ -290,6 +305,19 @@ class KeyframeStore:
         """Keyframe ``index``'s ``T_world_from_cam``: optimised when the graph holds it."""
         T = self._pose_of(index) if self._pose_of is not None else None
         return self._keyframes[index].T_world_from_cam_online if T is None else T
+
+    def on_graph_moved(self, listener: Callable[[GraphMoved], None]) -> None:
+        """Call ``listener`` (on the Slam's thread) with each "graph moved" event."""
+        self._listeners.append(listener)
+
+    def graph_moved(self, event: GraphMoved) -> None:
+        """HOOK (loop closing): the pose graph moved; listeners are told."""
+        self.moves.append(event)
+        for listener in self._listeners:
+            try:
+                listener(event)
+            except Exception:  # a listener's trouble must not stop the SLAM
+                log.exception("a graph-moved listener failed")
 
     def pose_online(self, index: int) -> FloatArray:
         """Keyframe ``index``'s ``T_world_from_cam`` when it was made: the odometry's, which

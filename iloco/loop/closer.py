@@ -107,6 +107,9 @@ class LoopCloser:
         self.vocabulary_error: str | None = None
         try:
             self.vocabulary = default_vocabulary()
+            #: The trained words and those this session grows (RTAB-Map's incremental
+            #: vocabulary): a thin default still tells real rooms apart.
+            self.words = self.vocabulary.session()
         except VocabularyError as err:
             self.vocabulary_error = str(err)
             log.error("loop closing: no vocabulary (%s): loops from vision are off", err)
@@ -129,6 +132,9 @@ class LoopCloser:
     def report(self) -> dict:
         out = self.stats.as_dict()
         out["vocabulary"] = getattr(self.vocabulary, "id", None)
+        if self.vocabulary is not None:
+            out["words_grown"] = int(self.words.n_new_words)
+            out["words_bytes"] = int(self.words.nbytes)
         if self.vocabulary_error:
             out["vocabulary_error"] = self.vocabulary_error
         if self._places is not None:
@@ -157,7 +163,7 @@ class LoopCloser:
     def _visual_loop(self, kf: Keyframe, frame) -> VerifiedLoop | None:
         cfg = self.config
         t0 = time.perf_counter()
-        bow = self.vocabulary.transform(kf.descriptors)
+        bow = self.words.transform(kf.descriptors)
         candidates = self._candidates(kf, bow)
         self.database.add(kf.index, bow)
         self._bows[kf.index] = bow

@@ -157,19 +157,17 @@ class BowDatabase:
         return self._n_alive
 
     def __contains__(self, entry: object) -> bool:
-        i = self._index.get(entry)  # type: ignore[arg-type]
-        return i is not None and bool(self._alive[i])
+        return entry in self._index
 
     def entries(self) -> list[int]:
         """The stored entries, in the order they were added."""
         with self._lock:
-            return [e for e, i in self._index.items() if self._alive[i]]
+            return list(self._index)
 
     def bow(self, entry: int) -> BowVector:
         """The vector stored for ``entry`` (KeyError if none)."""
-        i = self._index[entry]
-        bow = self._bows[i]
-        if bow is None:
+        bow = self._bows[self._index[entry]]
+        if bow is None:  # cannot be: removed entries leave the index
             raise KeyError(entry)
         return bow
 
@@ -197,13 +195,15 @@ class BowDatabase:
         weights = np.ascontiguousarray(bow.weights, dtype=np.float64)
         if len(words) != len(weights):
             raise ValueError("a bag of words needs one weight per word")
+        if len(words) and words.min() < 0:
+            raise ValueError("word ids are never negative")
         with self._lock:
             if entry in self._index:
                 raise ValueError(f"entry {entry} is already in the database")
             i = self._n
             self._grow_entries(i + 1)
-            if len(words) and words[-1] >= len(self._off):
-                self._grow_words(int(words[-1]) + 1)
+            if len(words) and words.max() >= len(self._off):
+                self._grow_words(int(words.max()) + 1)
             self._make_room(words)
             self._used = int(
                 _add_postings(
@@ -220,11 +220,10 @@ class BowDatabase:
             self._live_postings += len(words)
 
     def remove(self, entry: int) -> None:
-        """Forget ``entry`` (a culled keyframe); its postings are skipped until compacted."""
+        """Forget ``entry`` (a culled keyframe; its id may be added again). Its postings are
+        skipped, and dropped when the pool is packed."""
         with self._lock:
-            i = self._index[entry]
-            if not self._alive[i]:
-                raise KeyError(entry)
+            i = self._index.pop(entry)
             self._alive[i] = False
             self._n_alive -= 1
             bow = self._bows[i]
@@ -272,25 +271,25 @@ class BowDatabase:
         elif exclude is not None:
             drop = np.fromiter((int(e) for e in exclude), np.int64)
             keep &= ~np.isin(ids, drop)
-        keep &= score >= min_score
         cand, score, shared, ids = cand[keep], score[keep], shared[keep], ids[keep]
         # Best first; equal scores: the entry added first.
         order = np.lexsort((cand, -score))
         limit = max(int(max_results), 0)
         if predicate is not None:
-            # Asked lazily, in score order, unless the shared-words cut needs them all.
-            wanted = len(order) if min_shared_ratio > 0.0 else limit
+            # Asked lazily, best first, unless the shared-words cut needs every candidate.
+            everyone = min_shared_ratio > 0.0
             kept = []
             for k in order.tolist():
-                if len(kept) >= wanted:
+                if not everyone and (len(kept) >= limit or score[k] < min_score):
                     break
                 if not predicate(int(ids[k])):
                     kept.append(k)
             order = np.asarray(kept, np.int64)
         if min_shared_ratio > 0.0 and len(order):
+            # ORB-SLAM's cut: against the most words any candidate shares, whatever it scores.
             most = shared[order].max()
             order = order[shared[order] > min_shared_ratio * most]
-        order = order[:limit]
+        order = order[score[order] >= min_score][:limit]
         return [Match(int(ids[k]), float(score[k]), int(shared[k])) for k in order.tolist()]
 
     # --- storage ---

@@ -680,6 +680,11 @@ class DepthPlaceRecognizer:
         up = None if self._up is None else [round(float(v), 4) for v in self._up]
         return {**self.stats, "up": up, "up_source": dict(self._up_info)}
 
+    @property
+    def submap_anchors(self) -> list[int]:
+        """The keyframe index each submap is anchored to (its ``match_index``), in order."""
+        return [m.index for m in self._submaps]
+
     def __len__(self) -> int:
         return len(self._submaps)
 

@@ -39,8 +39,9 @@ __all__ = [
 
 #: Picture size (width, height) of a view: the VO's colour size.
 VIEW_SIZE = (640, 360)
-#: Views per texture: ~23 textures x 60 views ~ 1400 pictures, ~1.2 M descriptors. More views
-#: changed the test textures' retrieval by less than run-to-run noise (bench/bench_bow.py).
+#: Views per texture: 23 textures x 60 views = 1380 pictures, 1.37 M descriptors, ~14 per
+#: word of a 10^5-word tree (fewer leave the leaves' centres and idf to a handful of samples);
+#: 25-55 s to train on this 2-core machine, most of it ORB.
 DEFAULT_VIEWS = 60
 
 

@@ -17,10 +17,11 @@ so that the descriptors of a real room get words of their own. The trained tree 
 changed: new words live in the session object, take ids after the tree's, and weigh by the
 session's counts. **On by default** (``Vocabulary.session()``), by measurement
 (``bench/bench_bow.py``: 1000 keyframes, revisits of test textures and of real pictures):
-growing at 65 bits raised real pictures' recall@1 from 0.81 to 0.90 and left the test
-textures' (0.68) alone, for ~2 ms more per keyframe at 1000 keyframes and ~300 bytes per
-grown word (~100 words per keyframe; at most ``max_new_words``). :meth:`Vocabulary.transform`
-itself never grows words.
+growing at 65 bits raised real pictures' recall@1 from 0.82 to 0.86 (96 revisits; 0.81 to
+0.90 over 192) and left the test textures' alone (0.73), for ~1.2 ms more per keyframe at
+1000 keyframes (2.1 ms with the query, p95 5.8) and ~300 bytes per grown word (~120 words
+per keyframe, 41 MB at 1000 keyframes; at most ``max_new_words``).
+:meth:`Vocabulary.transform` itself never grows words.
 
 Why words are shared so rarely: two views of one corner (descriptors < 50 bits apart) reach
 the same leaf of a 10 x 4 tree 17% of the time only (75% the same node at depth 1, 50% at
@@ -34,6 +35,7 @@ import hashlib
 import json
 import threading
 import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -236,7 +238,7 @@ def _kmeanspp(x, k, draws):
 def _kmedians(
     x8: NDArray[np.uint8], k: int, rng: np.random.Generator, iterations: int
 ) -> NDArray[np.int32]:
-    """Cluster labels of ``x8`` (unique rows, more than ``k``) after k-medians, 0..m-1."""
+    """Cluster labels 0..m-1 (m <= k) of ``x8`` (more than ``k`` rows) after k-medians."""
     x = x8.view(np.uint64)
     seeds = _kmeanspp(x, k, rng.random(k))
     centres = np.ascontiguousarray(x8[seeds])
@@ -250,7 +252,7 @@ def _kmedians(
         centres = np.ascontiguousarray(centres[size > 0])  # empty clusters are dropped
     labels, _ = _assign(x, centres.view(np.uint64))
     # Dense labels (a centre may end up nearest to nothing).
-    used, labels = np.unique(labels, return_inverse=True)
+    _, labels = np.unique(labels, return_inverse=True)
     return labels.astype(np.int32)
 
 
@@ -398,9 +400,7 @@ class Vocabulary:
         self.parent = np.ascontiguousarray(parent, dtype=np.int32)
         n_nodes = len(self.parent)
         if self.centres.shape != (n_nodes, DESCRIPTOR_BYTES):
-            raise VocabularyError(
-                f"vocabulary: {self.centres.shape[0]} centres for {n_nodes} nodes"
-            )
+            raise VocabularyError(f"vocabulary: centres {self.centres.shape} for {n_nodes} nodes")
         if n_nodes < 2 or self.parent[0] != -1 or np.any(self.parent[1:] >= np.arange(1, n_nodes)):
             raise VocabularyError("vocabulary: the nodes are not a breadth-first tree")
         if np.any(self.parent[1:] < 0) or np.any(np.diff(self.parent[1:]) < 0):
@@ -415,7 +415,7 @@ class Vocabulary:
         self.idf = np.ascontiguousarray(idf, dtype=np.float64)
         if self.idf.shape != (len(self.word_node),) or not np.all(np.isfinite(self.idf)):
             raise VocabularyError(
-                f"vocabulary: {self.idf.shape[0]} idf weights for {len(self.word_node)} words"
+                f"vocabulary: idf {self.idf.shape} (finite?) for {len(self.word_node)} words"
             )
         self.depth = np.zeros(n_nodes, np.int32)
         while True:  # one pass per level (parents come before their children)
@@ -558,8 +558,11 @@ class Vocabulary:
             raise
         except FileNotFoundError:
             raise VocabularyError(f"{path}: no such vocabulary file") from None
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
-            raise VocabularyError(f"{path}: not a readable vocabulary file ({err})") from None
+        except (OSError, ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile,
+                zlib.error) as err:  # fmt: skip
+            raise VocabularyError(
+                f"{path}: not a readable vocabulary file ({_one_line(err)})"
+            ) from None
         try:
             vocab = cls(
                 fields["centres"],
@@ -572,8 +575,8 @@ class Vocabulary:
             )
         except VocabularyError as err:
             raise VocabularyError(f"{path}: {err}") from None
-        except (ValueError, TypeError) as err:
-            raise VocabularyError(f"{path}: inconsistent vocabulary ({err})") from None
+        except (ValueError, TypeError, IndexError) as err:
+            raise VocabularyError(f"{path}: inconsistent vocabulary ({_one_line(err)})") from None
         if vocab.id != str(fields["id"]):
             raise VocabularyError(
                 f"{path}: content does not match its id {fields['id']} (corrupt file)"
@@ -585,6 +588,10 @@ class Vocabulary:
 def default_vocabulary() -> Vocabulary:
     """The vocabulary shipped with iloco (``iloco vocab train --seed 0``), loaded once."""
     return Vocabulary.load(_SHIPPED)
+
+
+def _one_line(err: Exception) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
 
 
 def _leaf_mask(parent: NDArray[np.int32]) -> NDArray[np.bool_]:

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 from iloco.config import LoopClosingConfig, WorkersConfig
 from iloco.geometry import adjoint, invert_pose, se3_log
-from iloco.keyframes import KeyframeStore
+from iloco.keyframes import GraphMoved, KeyframeStore
 from iloco.loop.closer import LoopCloser
 from iloco.loop.verify import VerifiedLoop
 from iloco.odometry.pose_solvers import relative_motion
@@ -49,15 +49,6 @@ class LoopRecord:
 
     event: dict
     accepted: bool
-
-
-@dataclass
-class GraphMoved:
-    """The pose graph moved after a loop (the dense map's cue to follow): from the solution
-    of keyframe ``solution_of`` on, keyframe poses are ``KeyframeStore.pose``'s new ones."""
-
-    solution_of: int
-    loops: int
 
 
 @dataclass
@@ -109,10 +100,8 @@ class LoopClosing:
         #: loop moves the graph).
         self.T_map_from_odom = np.eye(4)
         self._awaiting: int | None = None  # the keyframe whose solution follows a new loop
-        #: "graph moved" events, in order (:class:`GraphMoved`).
-        self.graph_moved: list[GraphMoved] = []
-        self._moved_seen = 0
         self._accepted = 0
+        self._seen: dict[int, FloatArray] = {}  # keyframe positions at the last move
 
     # --- requests --------------------------------------------------------------------------
     def keyframe_made(self, index: int) -> None:
@@ -247,8 +236,18 @@ class LoopClosing:
         if newest is not None:
             self.T_map_from_odom = graph.pose(newest) @ invert_pose(self._odometry_pose(newest))
         self._awaiting = None
-        self.graph_moved.append(GraphMoved(graph.solution_of, self._accepted))
+        self.store.graph_moved(GraphMoved(graph.solution_of, self._accepted, self._shift()))
         self._mark_removed()
+
+    def _shift(self) -> float:
+        """The largest move of a keyframe's position since the last "graph moved"."""
+        shift = 0.0
+        for kf in self.store:
+            p = self.store.pose(kf.index)[:3, 3]
+            before = self._seen.get(kf.index, kf.T_world_from_cam_online[:3, 3])
+            shift = max(shift, float(np.linalg.norm(p - before)))
+            self._seen[kf.index] = p
+        return shift
 
     def _mark_removed(self) -> None:
         removed = {(i, j): chi2 for i, j, chi2 in self.graph.removed_loops}
@@ -268,7 +267,8 @@ class LoopClosing:
             "removed": sum(bool(e["removed"]) for e in events),
             "rejected_by_gates": dict(self.state.rejected),
             "rejected": [r.event for r in self.state.records if not r.accepted],
-            "graph_moved": len(self.graph_moved),
+            "graph_moved": len(self.store.moves),
+            "graph_moved_max_shift_m": max((m.max_shift_m for m in self.store.moves), default=0.0),
             "keyframe_stamps": [kf.stamp for kf in self.store if kf.has_images],
             "closer": self.closer.report(),
         }

@@ -18,9 +18,7 @@ SIGMA_LOOP = 0.005
 DRIFT = 0.01  # m of x added to every odometry step
 
 
-def _out_and_back(
-    drift: float, remove_chi2: float | None = 20.1
-) -> tuple[PoseGraph, np.ndarray]:
+def _out_and_back(drift: float, remove_chi2: float | None = 20.1) -> tuple[PoseGraph, np.ndarray]:
     """5 m out along x and 5 m back, identity rotations; measured steps drift by ``drift``."""
     steps = np.array([1.0] * (N // 2) + [-1.0] * (N // 2))
     measured = steps + drift
