@@ -52,6 +52,7 @@ class CloserStats:
     verified: int = 0
     confirmed: int = 0
     unconfirmed: int = 0
+    errors: int = 0
     rejections: dict[str, int] = field(default_factory=dict)
     query_ms: list[float] = field(default_factory=list)
     verify_ms: list[float] = field(default_factory=list)
@@ -71,6 +72,7 @@ class CloserStats:
             "verified": self.verified,
             "confirmed": self.confirmed,
             "unconfirmed": self.unconfirmed,
+            "errors": self.errors,
             "rejections": dict(self.rejections),
             "query_ms_median": median(self.query_ms),
             "query_ms_p95": float(np.percentile(self.query_ms, 95)) if self.query_ms else None,
@@ -124,7 +126,13 @@ class LoopCloser:
 
     def handle(self, method: str, args: tuple):
         if method == "keyframe":
-            return self.keyframe(*args)
+            try:
+                return self.keyframe(*args)
+            except Exception as err:  # one bad keyframe must not end the session's loops
+                self.stats.errors += 1
+                if self.stats.errors <= 3:
+                    log.exception("loop closing failed on keyframe %s: %s", args[0], err)
+                return []
         if method == "report":
             return self.report()
         raise ValueError(f"the loop closer has no request {method!r}")

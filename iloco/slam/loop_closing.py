@@ -207,22 +207,23 @@ class LoopClosing:
 
     def _event(self, loop: VerifiedLoop, chi2: float, dt: float, ddeg: float) -> dict:
         q, m = self.store[loop.query], self.store[loop.match]
+        # The first eight are what the report's loop table shows.
         return {
+            "t_query": q.t,
             "query": int(loop.query),
             "match": int(loop.match),
-            "t_query": q.t,
+            "method": loop.method,
+            "inliers": int(loop.inliers),
+            "correction_m": float(dt),
+            "correction_deg": float(ddeg),
+            "removed": False,
+            "chi2": chi2,
             "t_match": m.t,
             "stamp_query": q.stamp,
             "stamp_match": m.stamp,
-            "method": loop.method,
-            "inliers": int(loop.inliers),
             "icp_overlap": round(float(loop.icp_overlap), 3),
             "icp_rmse_m": float(loop.icp_rmse),
-            "chi2": chi2,
-            "correction_m": float(dt),
-            "correction_deg": float(ddeg),
             "T_match_from_query": np.asarray(loop.T_match_from_query).round(6).tolist(),
-            "removed": False,
         }
 
     # --- the graph moved -------------------------------------------------------------------
