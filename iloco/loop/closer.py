@@ -27,6 +27,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -179,13 +180,20 @@ class LoopCloser:
         self.stats.query_ms.append(1e3 * (time.perf_counter() - t0))
         if kf.t - self._last_confirmed_t < cfg.cooldown_s:
             return None
-        for match in candidates[: cfg.max_verified]:
+        return self._first_verified(
+            [partial(self._verify_visual, kf, frame, m) for m in candidates[: cfg.max_verified]]
+        )
+
+    def _verify_visual(self, kf: Keyframe, frame, m: int) -> tuple[VerifiedLoop | None, str]:
+        other, other_frame = self.store[m], self.store.frame(m)
+        return verify_visual(kf, frame, other, other_frame, self.config, self.vo, self.icp)
+
+    def _first_verified(self, attempts) -> VerifiedLoop | None:
+        """The first verification that passes (each one timed, each failure counted)."""
+        for attempt in attempts:
             self.stats.candidates += 1
             t1 = time.perf_counter()
-            other = self.store[match]
-            loop, why = verify_visual(
-                kf, frame, other, self.store.frame(match), cfg, self.vo, self.icp
-            )
+            loop, why = attempt()
             self.stats.verify_ms.append(1e3 * (time.perf_counter() - t1))
             if loop is not None:
                 self.stats.verified += 1
@@ -263,21 +271,17 @@ class LoopCloser:
             self.stats.queries += 1
         if kf.t - self._last_confirmed_t < cfg.cooldown_s:
             return None
-        for cand in candidates[: cfg.max_verified]:
-            self.stats.candidates += 1
-            t1 = time.perf_counter()
-            query, match = self.store[cand.query_index], self.store[cand.match_index]
-            qframe = frame if query.index == kf.index else self.store.frame(query.index)
-            mframe = self.store.frame(match.index)
-            loop, why = verify_depth(
-                query, qframe, match, mframe, cand.T_match_from_query, cfg, self.icp
-            )
-            self.stats.verify_ms.append(1e3 * (time.perf_counter() - t1))
-            if loop is not None:
-                self.stats.verified += 1
-                return loop
-            self.stats.reject(why)
-        return None
+        return self._first_verified(
+            [partial(self._verify_depth, kf, frame, c) for c in candidates[: cfg.max_verified]]
+        )
+
+    def _verify_depth(self, kf: Keyframe, frame, cand) -> tuple[VerifiedLoop | None, str]:
+        query, match = self.store[cand.query_index], self.store[cand.match_index]
+        qframe = frame if query.index == kf.index else self.store.frame(query.index)
+        mframe = self.store.frame(match.index)
+        return verify_depth(
+            query, qframe, match, mframe, cand.T_match_from_query, self.config, self.icp
+        )
 
     # --- consistency -----------------------------------------------------------------------
     def _confirm(self, loop: VerifiedLoop) -> list[VerifiedLoop]:

@@ -125,12 +125,8 @@ def verify_visual(
         return None, f"vision: {why or 'no pose'}"
     if track.inliers < config.min_inliers:
         return None, f"vision: {track.inliers} inliers"
-    result = refine_by_icp(match_frame, query_frame, track.T_kf_from_cur, icp)
+    result, overlap, why = _checked_icp(match_frame, query_frame, track.T_kf_from_cur, config, icp)
     if result is None:
-        return None, "no depth"
-    overlap = icp_overlap(result, icp)
-    why = _icp_rejection(result, overlap, config)
-    if why:
         return None, why
     dt, dr = relative_motion(track.T_kf_from_cur, result.T_ref_from_cur)
     gap_m, gap_deg = config.max_visual_icp_gap
@@ -155,12 +151,8 @@ def verify_depth(
 ) -> tuple[VerifiedLoop | None, str]:
     """ICP from the depth-only detector's guess ``T_match_from_query``: the loop, or None and
     why not. The ICP must not be degenerate: a flat wall slides."""
-    result = refine_by_icp(match_frame, query_frame, T_guess, icp)
+    result, overlap, why = _checked_icp(match_frame, query_frame, T_guess, config, icp)
     if result is None:
-        return None, "no depth"
-    overlap = icp_overlap(result, icp)
-    why = _icp_rejection(result, overlap, config)
-    if why:
         return None, why
     if result.degenerate:
         return None, "ICP degenerate"
@@ -178,6 +170,22 @@ def verify_depth(
         info,
     )
     return loop, ""
+
+
+def _checked_icp(
+    match_frame: RgbdFrame,
+    query_frame: RgbdFrame,
+    T_guess: FloatArray,
+    config: LoopClosingConfig,
+    icp: IcpConfig,
+) -> tuple[IcpResult | None, float, str]:
+    """:func:`refine_by_icp` and its gates: the result and its overlap, or None and why."""
+    result = refine_by_icp(match_frame, query_frame, T_guess, icp)
+    if result is None:
+        return None, 0.0, "no depth"
+    overlap = icp_overlap(result, icp)
+    why = _icp_rejection(result, overlap, config)
+    return (None, overlap, why) if why else (result, overlap, "")
 
 
 def _icp_rejection(result: IcpResult, overlap: float, config: LoopClosingConfig) -> str:
