@@ -181,8 +181,11 @@ class LoopClosingConfig(_Model):
     max_verified: int = Field(3, ge=1)
     #: A loop is accepted once this many detections on nearby query keyframes agree.
     consistent_detections: int = Field(2, ge=1)
-    #: Seconds after a detection within which the confirming ones must come.
+    #: Seconds after a detection within which the confirming ones must come: vision asks
+    #: at every keyframe; the depth detector at every submap (0.75 m of travel, seconds
+    #: apart where the phone pans), so its window is longer.
     consistency_window_s: float = Field(2.0, gt=0)
+    consistency_window_depth_s: float = Field(6.0, gt=0)
     #: After a confirmed loop, keyframes this much later (s) are not verified (they enter
     #: the database): the loop and the local map already join them to the old place.
     cooldown_s: float = Field(1.0, ge=0)
@@ -199,12 +202,19 @@ class LoopClosingConfig(_Model):
     #: covariance (the odometry chain's between the two keyframes plus the loop's).
     gate_chi2: float = Field(22.5, gt=0)
     #: Drift the chain's covariance is widened by, per metre of path between the keyframes
-    #: (m/m, deg/m): the smoother's covariances are its own view of its error.
-    drift_per_metre: tuple[float, float] = (0.01, 0.2)
+    #: (m/m, deg/m): the smoother's covariances are its own view of its error. Behind the
+    #: visual front end (0.5 %: the corridor's repeated doors gave consistent false loops
+    #: 1.2 m off after 40 m, which 1 % and 0.2 deg/m let through), and behind depth ICP,
+    #: which drifts more (the room loop measured 3.7 % without loops).
+    drift_per_metre: tuple[float, float] = (0.005, 0.02)
+    drift_per_metre_depth: tuple[float, float] = (0.02, 0.2)
     #: Where the world is gravity-aligned, a loop may tilt the query by at most this (deg).
     max_tilt_deg: float = Field(3.0, ge=0)
     #: The loop factor's covariance floor (m, deg) and its robust kernel.
     sigma_floor: tuple[float, float] = (0.01, 0.5)
+    #: The Cauchy kernel's scale is this times the loop's correction in its own sigmas (at
+    #: least the default 4): the correction a gated loop asks for is not weighed down.
+    kernel_margin: float = Field(2.0, ge=0)
     #: After the optimisation a loop whose chi-square (6 dof) stays above this is removed
     #: (20.1: three sigma).
     remove_chi2: float = Field(20.1, gt=0)

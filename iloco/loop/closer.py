@@ -11,8 +11,9 @@ For every keyframe with pictures, in order:
 2. **verification** (:mod:`iloco.loop.verify`): vision, then depth ICP, up to
    ``max_verified`` candidates, the first that passes wins;
 3. **consistency**: a detection is confirmed when ``consistent_detections`` detections on
-   query keyframes at most ``consistency_window_s`` apart agree: the odometry between the
-   queries and between the matches carries one loop's relative pose onto the other's within
+   query keyframes at most ``consistency_window_s`` apart agree (``_depth_s`` for the depth
+   detector's, which asks once a submap): the odometry between the queries and between the
+   matches carries one loop's relative pose onto the other's within
    ``consistency_tolerance``. Then every detection of the chain is handed out, and the next
    ``cooldown_s`` are not verified (the loop and the local map join them to the old place).
 
@@ -276,12 +277,42 @@ class LoopCloser:
         )
 
     def _verify_depth(self, kf: Keyframe, frame, cand) -> tuple[VerifiedLoop | None, str]:
-        query, match = self.store[cand.query_index], self.store[cand.match_index]
+        """ICP of the query against the old keyframe that looks most like it: the density
+        images match submaps (metres of travel), whose anchor keyframes may look elsewhere;
+        the guess carries over to its neighbours by the odometry, locally exact."""
+        query = self.store[cand.query_index]
         qframe = frame if query.index == kf.index else self.store.frame(query.index)
-        mframe = self.store.frame(match.index)
-        return verify_depth(
-            query, qframe, match, mframe, cand.T_match_from_query, self.config, self.icp
-        )
+        why = "no view of the place"
+        for match, T_guess in self._views_of(cand):
+            loop, why = verify_depth(
+                query, qframe, match, self.store.frame(match.index), T_guess, self.config, self.icp
+            )
+            if loop is not None:
+                return loop, ""
+        return None, why
+
+    def _views_of(self, cand, window_s: float = 3.0, max_angle_deg: float = 35.0, most: int = 3):
+        """Keyframes near the candidate's match (in time) whose camera the guess puts closest
+        to the query's view, with the guess moved to each: ``[(keyframe, T_kf_from_query)]``."""
+        anchor = self.store[cand.match_index]
+        T_w_anchor = self.store.pose_online(anchor.index)
+        scored = []
+        lo = anchor.index
+        while lo > 0 and anchor.t - self.store[lo - 1].t <= window_s:
+            lo -= 1
+        hi = anchor.index
+        while hi + 1 < len(self.store) and self.store[hi + 1].t - anchor.t <= window_s:
+            hi += 1
+        for k in range(lo, hi + 1):
+            other = self.store[k]
+            if not other.has_images or other.index == cand.query_index:
+                continue
+            T = invert_pose(self.store.pose_online(k)) @ T_w_anchor @ cand.T_match_from_query
+            angle = float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
+            if angle <= max_angle_deg:
+                scored.append((angle / 10.0 + float(np.linalg.norm(T[:3, 3])), k, T))
+        scored.sort(key=lambda s: s[0])
+        return [(self.store[k], T) for _, k, T in scored[:most]]
 
     # --- consistency -----------------------------------------------------------------------
     def _confirm(self, loop: VerifiedLoop) -> list[VerifiedLoop]:
@@ -306,7 +337,7 @@ class LoopCloser:
         """Whether two detections tell one story: the odometry between their queries and
         between their matches carries ``a``'s relative pose onto ``b``'s."""
         dt_s = self.store[b.query].t - self.store[a.query].t
-        if b.query == a.query or dt_s > self.config.consistency_window_s:
+        if b.query == a.query or dt_s > self._window_s(b):
             return False
         pose = self.store.pose_online
         T_ma_mb = invert_pose(pose(a.match)) @ pose(b.match)
@@ -316,11 +347,16 @@ class LoopCloser:
         tol_m, tol_deg = self.config.consistency_tolerance
         return dt <= tol_m and np.degrees(dr) <= tol_deg
 
+    def _window_s(self, loop: VerifiedLoop) -> float:
+        if loop.method == "depth":
+            return self.config.consistency_window_depth_s
+        return self.config.consistency_window_s
+
     def _expire(self, index: int) -> None:
         t = self.store[index].t
         keep = []
         for p in self._pending:
-            if t - self.store[p.query].t <= self.config.consistency_window_s:
+            if t - self.store[p.query].t <= self._window_s(p):
                 keep.append(p)
             elif p.query not in self._confirmed_queries:
                 self.stats.unconfirmed += 1

@@ -148,13 +148,16 @@ def verify_depth(
     T_guess: FloatArray,
     config: LoopClosingConfig,
     icp: IcpConfig,
+    max_degenerate: int = 2,
 ) -> tuple[VerifiedLoop | None, str]:
     """ICP from the depth-only detector's guess ``T_match_from_query``: the loop, or None and
-    why not. The ICP must not be degenerate: a flat wall slides."""
+    why not. At most ``max_degenerate`` directions may be degenerate (a wall and the floor
+    leave one free): the ICP keeps the guess there and its covariance says it does not know
+    them (``IcpConfig.degenerate_sigma``), so the loop constrains only what it saw."""
     result, overlap, why = _checked_icp(match_frame, query_frame, T_guess, config, icp)
     if result is None:
         return None, why
-    if result.degenerate:
+    if len(result.degenerate_directions) > max_degenerate:
         return None, "ICP degenerate"
     dt, dr = relative_motion(T_guess, result.T_ref_from_cur)
     info = {"guess_to_icp_m": dt, "guess_to_icp_deg": float(np.degrees(dr))}

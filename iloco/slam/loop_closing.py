@@ -13,9 +13,11 @@ against the graph before it joins it:
 - **tilt**: where the world is gravity-aligned, the loop may not tilt the new keyframe by
   more than ``max_tilt_deg``: the IMU sees roll and pitch, so a loop that disagrees is wrong;
 
-then goes in as a robust (Cauchy) between-factor with a floored covariance, and the graph is
-optimised. The graph itself takes out a loop whose residual stays above three sigma after
-the optimisation (:class:`iloco.backend.pose_graph.PoseGraph`).
+then goes in as a robust (Cauchy) between-factor with a floored covariance, its kernel
+scaled so that the correction it asks for is inside it (else a true loop after drift is
+weighed down before the optimisation can follow it), and the graph is optimised. The graph
+itself takes out a loop whose residual stays above three sigma after the optimisation
+(:class:`iloco.backend.pose_graph.PoseGraph`).
 
 **map-from-odometry.** The smoother's (odometry) world does not jump; the graph's does. The
 online pose is the odometry's moved by ``T_map_from_odom``, which changes only when a
@@ -31,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from iloco.backend.smoother import CAUCHY_K
 from iloco.config import LoopClosingConfig, WorkersConfig
 from iloco.geometry import adjoint, invert_pose, se3_log
 from iloco.keyframes import GraphMoved, KeyframeStore
@@ -136,7 +139,8 @@ class LoopClosing:
         m, q = loop.match, loop.query
         T_dev = self.T_dev_from_cam @ loop.T_match_from_query @ self._T_cam_from_dev
         cov = self._floored(self._Ad @ loop.covariance @ self._Ad.T)
-        predicted, chain = self._prediction(m, q)
+        drift = cfg.drift_per_metre_depth if loop.method == "depth" else cfg.drift_per_metre
+        predicted, chain = self._prediction(m, q, drift)
         S = cov + chain
         d = se3_log(invert_pose(predicted) @ T_dev)
         try:
@@ -156,7 +160,7 @@ class LoopClosing:
             self.state.records.append(LoopRecord(event, False))
             log.info("loop %d -> %d rejected by the %s gate (chi2 %.1f)", q, m, why, chi2)
             return
-        self.graph.add_loop(m, q, T_dev, cov, kernel="cauchy")
+        self.graph.add_loop(m, q, T_dev, cov, kernel="cauchy", k=self._kernel_scale(d, cov))
         self.graph.optimise()
         self.state.records.append(LoopRecord(event, True))
         self._accepted += 1
@@ -166,6 +170,19 @@ class LoopClosing:
             q, m, loop.method, loop.inliers, 100 * dt, np.degrees(dr),
         )  # fmt: skip
 
+    def _kernel_scale(self, d: FloatArray, cov: FloatArray) -> float:
+        """The Cauchy kernel's scale (sigmas of the whitened residual): the correction this
+        loop asks for, measured in its own covariance, fits inside it. A true loop after
+        drift sits many of its own sigmas from the graph (the chi-square gate judged that
+        against the chain's covariance); at the default scale the kernel would weigh it down
+        before the optimisation could follow it. A loop the optimisation still disagrees
+        with after that is removed (:class:`~iloco.backend.pose_graph.PoseGraph`)."""
+        try:
+            own = float(np.sqrt(max(d @ np.linalg.solve(cov, d), 0.0)))
+        except np.linalg.LinAlgError:
+            own = 0.0
+        return max(CAUCHY_K, self.config.kernel_margin * own)
+
     def _floored(self, cov: FloatArray) -> FloatArray:
         """The loop's covariance, no tighter than ``sigma_floor`` per axis."""
         sm, sdeg = self.config.sigma_floor
@@ -173,7 +190,9 @@ class LoopClosing:
         cov = 0.5 * (cov + cov.T)
         return cov + np.diag(np.maximum(floor - np.diag(cov), 0.0))
 
-    def _prediction(self, m: int, q: int) -> tuple[FloatArray, FloatArray]:
+    def _prediction(
+        self, m: int, q: int, drift_per_metre: tuple[float, float]
+    ) -> tuple[FloatArray, FloatArray]:
         """The graph's ``T_m_from_q`` (device) and its covariance (the odometry chain's,
         widened by the drift allowance over the path between them)."""
         graph = self.graph
@@ -193,7 +212,7 @@ class LoopClosing:
             P = A @ P @ A.T
             if odo is not None:
                 P = P + odo[1]
-        a_m, a_deg = self.config.drift_per_metre
+        a_m, a_deg = drift_per_metre
         drift = np.array([np.radians(a_deg * path) ** 2] * 3 + [(a_m * path) ** 2] * 3)
         return T_pred, P + np.diag(drift)
 

@@ -59,8 +59,8 @@ def test_a_loop_that_fits_the_graph_goes_in(closing) -> None:
 
 
 def test_a_loop_a_metre_off_fails_the_chi_square_gate(closing) -> None:
-    """The chain's covariance with the drift allowance (1 % of 8.5 m of path) is ~9 cm: a
-    metre is eleven sigma."""
+    """The chain's covariance with the drift allowance (0.5 % of 8.5 m of path) is ~4 cm: a
+    metre is twenty sigma."""
     lc, poses = closing
     T_true = invert_pose(poses[2]) @ poses[N - 1]
     lc._judge(_loop(T_true @ make_pose(t=[1.0, 0.0, 0.0])))
