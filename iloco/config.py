@@ -210,8 +210,11 @@ class LoopClosingConfig(_Model):
     drift_per_metre_depth: tuple[float, float] = (0.02, 0.2)
     #: Where the world is gravity-aligned, a loop may tilt the query by at most this (deg).
     max_tilt_deg: float = Field(3.0, ge=0)
-    #: The loop factor's covariance floor (m, deg) and its robust kernel.
-    sigma_floor: tuple[float, float] = (0.01, 0.5)
+    #: The loop factor's covariance floor (m, deg): what verified loops measured against the
+    #: truth (up to 2 cm and 1 deg; ICP's own covariance is far smaller). At 1 cm and 0.5 deg,
+    #: true loops in two-rooms and the corridor stayed just above three sigma after the
+    #: optimisation (chi2 20.2-21.4) and were removed.
+    sigma_floor: tuple[float, float] = (0.02, 1.0)
     #: The Cauchy kernel's scale is this times the loop's correction in its own sigmas (at
     #: least the default 4): the correction a gated loop asks for is not weighed down.
     kernel_margin: float = Field(2.0, ge=0)

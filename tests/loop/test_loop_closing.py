@@ -69,8 +69,9 @@ def test_the_second_lap_closes_loops_that_are_all_true(session, visual) -> None:
 
 
 def test_loops_do_not_worsen_the_trajectory_and_reach_the_online_pose(session, visual) -> None:
-    """Measured: ATE 5.0 mm with loops, 5.1 without (the local map already joins the laps);
-    the online pose carries the map-from-odometry correction once the graph moved."""
+    """Measured (2026-12-25): ATE 8.4 mm with loops (24 of them, none false), 8.6 without:
+    the local map already joins the laps; the online pose carries the map-from-odometry
+    correction once the graph moved."""
     ate = _ate(session, visual)
     plain = _run(session, loops=False)
     try:
@@ -98,7 +99,7 @@ def test_a_wrong_loop_forced_into_the_graph_barely_moves_it(session, visual) -> 
 
 def test_loops_are_found_from_depth_alone(session) -> None:
     """Colour dropped: the depth front end and loops from density images of the depth;
-    measured: ATE 1.6 cm with loops against 3.1 without (0.52x)."""
+    measured (2026-12-25): ATE 11.2 mm with 12 loops (none false) against 49.1 without."""
     source = WithoutColour(session)
     slam = _run(source)
     try:
@@ -113,4 +114,4 @@ def test_loops_are_found_from_depth_alone(session) -> None:
         plain.close()
     assert score.accepted >= 1 and score.false == 0 and score.recall == 1.0
     assert {e["method"] for e in report["events"]} == {"depth"}
-    assert ate <= 0.8 * ate_plain, (ate, ate_plain)
+    assert ate <= 0.5 * ate_plain, (ate, ate_plain)
