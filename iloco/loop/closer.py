@@ -118,7 +118,6 @@ class LoopCloser:
             self.vocabulary_error = str(err)
             log.error("loop closing: no vocabulary (%s): loops from vision are off", err)
         self.database = BowDatabase()
-        self._bows: dict[int, object] = {}
         self._visual: list[int] = []  # keyframes in the database, in order
         self._places = None  # the depth-only detector, made for the first keyframe without features
         self._pending: list[VerifiedLoop] = []  # detections waiting for confirmation
@@ -176,7 +175,6 @@ class LoopCloser:
         bow = self.words.transform(kf.descriptors)
         candidates = self._candidates(kf, bow)
         self.database.add(kf.index, bow)
-        self._bows[kf.index] = bow
         self._visual.append(kf.index)
         self.stats.query_ms.append(1e3 * (time.perf_counter() - t0))
         if kf.t - self._last_confirmed_t < cfg.cooldown_s:
@@ -247,7 +245,7 @@ class LoopCloser:
         recent = self._visual[-3:]
         if not recent:
             return 0.0
-        return float(max(self.database.score(bow, self._bows[e]) for e in recent))
+        return float(max(self.database.score(bow, e) for e in recent))
 
     def _depth_loop(self, kf: Keyframe, frame) -> VerifiedLoop | None:
         from iloco.loop.geometric import DepthPlaceRecognizer

@@ -24,10 +24,13 @@ from numpy.typing import NDArray
 
 from iloco.config import LoopClosingConfig
 from iloco.keyframes import Keyframe
-from iloco.odometry.features import Features
 from iloco.odometry.icp import IcpResult, icp_align
 from iloco.odometry.pose_solvers import relative_motion
-from iloco.odometry.rgbd_keyframe import PreparedFrame, reference_keyframe
+from iloco.odometry.rgbd_keyframe import (
+    PreparedFrame,
+    prepared_from_features,
+    reference_keyframe,
+)
 from iloco.odometry.rgbd_tracking import track_visual
 from iloco.odometry.settings import IcpConfig, RgbdVoConfig
 from iloco.types import RgbdFrame
@@ -61,16 +64,7 @@ def prepared_keyframe(kf: Keyframe, frame: RgbdFrame) -> PreparedFrame | None:
     """A stored keyframe's features made ready for tracking (None: it has none)."""
     if not kf.has_features or kf.K is None:
         return None
-    n = len(kf.keypoints)
-    features = Features(
-        kf.keypoints.astype(float),
-        np.ascontiguousarray(kf.descriptors, dtype=np.uint8),
-        np.zeros(n, np.int32),
-        np.zeros(n, np.float32),
-    )
-    points = np.asarray(kf.points_cam, dtype=float).reshape(n, 3)
-    depth = np.where(np.isfinite(points).all(axis=1), points[:, 2], np.nan)
-    return PreparedFrame(frame, kf.K, features, points, depth)
+    return prepared_from_features(frame, kf.K, kf.keypoints, kf.descriptors, kf.points_cam)
 
 
 def icp_overlap(result: IcpResult, config: IcpConfig) -> float:

@@ -239,26 +239,34 @@ def keyframe_snapshot(prep: PreparedFrame, T_world: FloatArray) -> KeyframeSnaps
     )
 
 
-def reference_from_snapshot(snapshot: KeyframeSnapshot, config: RgbdVoConfig) -> Keyframe | None:
-    """A keyframe snapshot as a tracking reference (:func:`reference_keyframe` on the
-    snapshot's features); None when it has no working-picture intrinsics.
-
-    A snapshot keeps no pyramid levels or scores: the reference's are zero, which tracking
-    never reads (it weighs the *frame's* keypoints by their level, not the reference's).
-    """
-    if snapshot.K is None:
-        return None
-    uv = np.asarray(snapshot.keypoints, dtype=float).reshape(-1, 2)
+def prepared_from_features(
+    frame: RgbdFrame, K: Intrinsics, keypoints, descriptors, points_cam
+) -> PreparedFrame:
+    """Features handed out earlier (a snapshot's, a stored keyframe's) made ready for
+    tracking again. They keep no pyramid levels or scores: those are zero, which tracking
+    reads only of the *frame* it tracks (it weighs the frame's keypoints by their level)."""
+    uv = np.asarray(keypoints, dtype=float).reshape(-1, 2)
     n = len(uv)
     features = Features(
         uv,
-        np.ascontiguousarray(snapshot.descriptors, dtype=np.uint8).reshape(n, 32),
+        np.ascontiguousarray(descriptors, dtype=np.uint8).reshape(n, 32),
         np.zeros(n, np.int32),
         np.zeros(n, np.float32),
     )
-    points = np.asarray(snapshot.points_cam, dtype=float).reshape(n, 3)
+    points = np.asarray(points_cam, dtype=float).reshape(n, 3)
     depth = np.where(np.isfinite(points).all(axis=1), points[:, 2], np.nan)
-    prep = PreparedFrame(snapshot.frame, snapshot.K, features, points, depth)
+    return PreparedFrame(frame, K, features, points, depth)
+
+
+def reference_from_snapshot(snapshot: KeyframeSnapshot, config: RgbdVoConfig) -> Keyframe | None:
+    """A keyframe snapshot as a tracking reference (:func:`reference_keyframe` on the
+    snapshot's features, :func:`prepared_from_features`); None when it has no
+    working-picture intrinsics."""
+    if snapshot.K is None:
+        return None
+    prep = prepared_from_features(
+        snapshot.frame, snapshot.K, snapshot.keypoints, snapshot.descriptors, snapshot.points_cam
+    )
     return reference_keyframe(prep, np.asarray(snapshot.T_world_from_cam, float), config)
 
 

@@ -42,13 +42,11 @@ class PoseGraphOnWorker:
         self.loops: list[tuple[int, int]] = []
         #: The keyframe whose optimisation the poses are (-1: none yet).
         self.solution_of = -1
-        #: Solutions applied so far (one more each time the graph may have moved).
-        self.solutions = 0
         #: Loops the optimisation took out again ``(i, j, chi2)`` (as of the last solution).
         self.removed_loops: list[tuple[int, int, float]] = []
-        #: The odometry between consecutive keyframes as it went in: ``j -> (T_i_from_j,
-        #: covariance)`` (the loop gate's chain covariance is read from it).
-        self.odometry: dict[int, tuple[FloatArray, FloatArray]] = {}
+        #: The covariance of the odometry from keyframe ``j - 1`` to ``j``, as it went in
+        #: (the loop gate's chain covariance is read from it).
+        self.odometry_cov: dict[int, FloatArray] = {}
 
     def __len__(self) -> int:
         return len(self._times)
@@ -67,7 +65,7 @@ class PoseGraphOnWorker:
         self._check(i, j)
         T, cov = _copy(T_i_from_j), _copy(covariance)
         if int(j) == int(i) + 1:
-            self.odometry[int(j)] = (T, cov)
+            self.odometry_cov[int(j)] = cov
         self.worker.call("add_odometry", int(i), int(j), T, cov)
 
     def add_loop(
@@ -123,7 +121,6 @@ class PoseGraphOnWorker:
             self._optimised.update(zip(keys, poses, strict=True))
             self.solution_of = max(self.solution_of, res.tag)
             self.removed_loops = list(removed)
-            self.solutions += 1
 
     # --- what the Slam reads -------------------------------------------------------------
     @property

@@ -207,11 +207,11 @@ class LoopClosing:
         for k in range(m + 1, q + 1):
             step = invert_pose(self._odometry_pose(k - 1)) @ self._odometry_pose(k)
             path += float(np.linalg.norm(step[:3, 3]))
-            odo = graph.odometry.get(k)
+            cov = graph.odometry_cov.get(k)
             A = adjoint(invert_pose(step))
             P = A @ P @ A.T
-            if odo is not None:
-                P = P + odo[1]
+            if cov is not None:
+                P = P + cov
         a_m, a_deg = drift_per_metre
         drift = np.array([np.radians(a_deg * path) ** 2] * 3 + [(a_m * path) ** 2] * 3)
         return T_pred, P + np.diag(drift)

@@ -40,3 +40,18 @@ class Source(Protocol):
     def reference(self) -> Trajectory | None:
         """The reference camera trajectory (camera-to-world, OpenCV camera axes), if any."""
         ...
+
+
+#: How a yes/no option may be written on the command line.
+YES_NO_WORDS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
+
+
+def yes_no(value: object, what: str) -> bool:
+    """A yes/no source option as a bool (the command line gives words); ``what`` names it in
+    the error."""
+    if isinstance(value, bool):
+        return value
+    word = str(value).strip().lower()
+    if word not in YES_NO_WORDS:
+        raise SourceError(f"{what} must be true or false, not {word!r}")
+    return YES_NO_WORDS[word]

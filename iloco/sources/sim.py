@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from iloco import __version__
 from iloco.recording import SessionReader
-from iloco.sources.base import SourceError
+from iloco.sources.base import SourceError, yes_no
 
 if TYPE_CHECKING:
     from iloco.sim.session import SimOptions
@@ -32,8 +32,6 @@ def cache_dir() -> Path:
 #: Options added after sessions were first cached, at the value that draws what was drawn
 #: before them: left out of the key at that value, so that those sessions stay valid.
 _LATER_OPTIONS = {"gyro_residual": False, "lap_time": -1.0}
-#: How a yes/no option may be written on the command line.
-_BOOLEAN_WORDS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
 
 
 def cache_key(sim: object) -> str:
@@ -63,10 +61,8 @@ def sim_options(scenario: str, **options) -> SimOptions:
         if isinstance(value, list):  # from YAML: a config.yaml's source options
             options[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
     if isinstance(options.get("gyro_residual"), str):  # from the command line
-        word = options["gyro_residual"].strip().lower()
-        if word not in _BOOLEAN_WORDS:
-            raise SourceError(f"sim:{scenario}: gyro_residual must be true or false, not {word!r}")
-        options["gyro_residual"] = _BOOLEAN_WORDS[word]
+        what = f"sim:{scenario}: gyro_residual"
+        options["gyro_residual"] = yes_no(options["gyro_residual"], what)
     try:
         return SimOptions(scenario=scenario, **options)
     except (TypeError, ValueError) as err:

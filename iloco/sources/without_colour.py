@@ -5,21 +5,13 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
-from iloco.sources.base import Source, SourceError
+from iloco.sources.base import Source, yes_no
 from iloco.types import Event, RgbdFrame, Trajectory
-
-#: How a yes/no option may be written on the command line.
-_WORDS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
 
 
 def colour_option(value: object) -> bool:
-    """The ``colour`` option as a yes/no (the command line gives words)."""
-    if isinstance(value, bool):
-        return value
-    word = str(value).strip().lower()
-    if word not in _WORDS:
-        raise SourceError(f"colour must be true or false, not {value!r}")
-    return _WORDS[word]
+    """The ``colour`` option as a yes/no."""
+    return yes_no(value, "colour")
 
 
 class WithoutColour:
