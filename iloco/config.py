@@ -196,6 +196,13 @@ class LoopClosingConfig(_Model):
     min_icp_overlap: float = Field(0.3, gt=0, le=1)
     #: ICP's point-to-plane RMS (m) above which a verified pose is not trusted.
     max_icp_rmse: float = Field(0.02, gt=0)
+    #: A depth-only loop whose ICP pairs less than ``restart_below_overlap`` of the query's
+    #: points is tried again from its guess moved by this much (m) along each of the query
+    #: camera's axes; a start that pairs 10 points more of it wins (0: off). A density-image
+    #: guess 15-25 cm off along a wall slides to a local minimum that pairs less (room loop
+    #: seed 0: 62 % paired, 21 cm off, where the truth pairs 87 %).
+    depth_restart_m: float = Field(0.15, ge=0)
+    restart_below_overlap: float = Field(0.8, gt=0, le=1)
     #: The visual and the ICP pose may differ by at most this (m, deg).
     max_visual_icp_gap: tuple[float, float] = (0.05, 3.0)
     #: Chi-square (6 dof) of the loop against the pose graph's prediction, in their summed

@@ -8,7 +8,8 @@ be put into one frame twice, independently, and both ways agree:
    tracking (:func:`~iloco.odometry.rgbd_tracking.track_visual`), with ``min_inliers``;
 2. **depth ICP** from that pose (or from the depth-only detector's guess): point-to-plane, first
    with a wide gate that tolerates the guess's error, then the tracker's own gate; it must
-   cover ``min_icp_overlap`` of the query's depth points at a small RMS;
+   cover ``min_icp_overlap`` of the query's depth points at a small RMS. A depth-only guess
+   that ICP cannot pair well is tried again from nearby starts (:func:`restarted_icp`);
 3. the two poses may differ by at most ``max_visual_icp_gap``.
 
 What this module cannot judge (whether the loop fits the pose graph, whether consecutive
@@ -148,7 +149,9 @@ def verify_depth(
     why not. At most ``max_degenerate`` directions may be degenerate (a wall and the floor
     leave one free): the ICP keeps the guess there and its covariance says it does not know
     them (``IcpConfig.degenerate_sigma``), so the loop constrains only what it saw."""
-    result, overlap, why = _checked_icp(match_frame, query_frame, T_guess, config, icp)
+    result, overlap, why = _checked_icp(
+        match_frame, query_frame, T_guess, config, icp, restart_m=config.depth_restart_m
+    )
     if result is None:
         return None, why
     if len(result.degenerate_directions) > max_degenerate:
@@ -169,15 +172,60 @@ def verify_depth(
     return loop, ""
 
 
+def restarted_icp(
+    match_frame: RgbdFrame,
+    query_frame: RgbdFrame,
+    T_guess: FloatArray,
+    icp: IcpConfig,
+    restart_m: float,
+    below_overlap: float,
+    min_gain: float = 0.1,
+    rounds: int = 2,
+) -> IcpResult | None:
+    """:func:`refine_by_icp` from the guess and, where that pairs less than ``below_overlap``,
+    from starts ``restart_m`` away along each of the query camera's axes: the result that
+    pairs the most, each win by at least ``min_gain`` and with no more degenerate directions
+    (there ICP keeps its start, and the start is ours, not a measurement); up to ``rounds``
+    rounds, each around the last round's best. ICP descends to the nearest minimum: from a
+    guess off along a wall, one that pairs part of the view; the right one pairs more."""
+    best = refine_by_icp(match_frame, query_frame, T_guess, icp)
+    if best is None or restart_m <= 0:
+        return best
+    best_overlap = icp_overlap(best, icp) if best.ok else 0.0
+    centre = T_guess
+    for _ in range(rounds):
+        if best_overlap >= below_overlap:
+            break
+        improved = False
+        for axis in range(3):
+            for sign in (-1.0, 1.0):
+                shift = np.eye(4)
+                shift[axis, 3] = sign * restart_m
+                result = refine_by_icp(match_frame, query_frame, centre @ shift, icp)
+                ok = result is not None and result.ok
+                overlap = icp_overlap(result, icp) if ok else 0.0
+                free = len(result.degenerate_directions) if ok else 6
+                if overlap >= best_overlap + min_gain and free <= len(best.degenerate_directions):
+                    best, best_overlap, improved = result, overlap, True
+        if not improved:
+            break
+        centre = best.T_ref_from_cur
+    return best
+
+
 def _checked_icp(
     match_frame: RgbdFrame,
     query_frame: RgbdFrame,
     T_guess: FloatArray,
     config: LoopClosingConfig,
     icp: IcpConfig,
+    restart_m: float = 0.0,
 ) -> tuple[IcpResult | None, float, str]:
-    """:func:`refine_by_icp` and its gates: the result and its overlap, or None and why."""
-    result = refine_by_icp(match_frame, query_frame, T_guess, icp)
+    """:func:`restarted_icp` (no restarts at ``restart_m`` 0) and its gates: the result and
+    its overlap, or None and why."""
+    result = restarted_icp(
+        match_frame, query_frame, T_guess, icp, restart_m, config.restart_below_overlap
+    )
     if result is None:
         return None, 0.0, "no depth"
     overlap = icp_overlap(result, icp)

@@ -86,6 +86,38 @@ def test_depth_icp_corrects_a_guess_centimetres_off_and_refuses_a_wrong_place(ro
     assert wrong is None and why
 
 
+@pytest.mark.parametrize(("t", "axis"), [(2.0, 2), (11.0, 0), (14.0, 2)])
+def test_a_depth_guess_off_along_the_walls_is_restarted_to_the_truth(room, t, axis) -> None:
+    """A density-image guess 22 cm off: ICP from it alone settles in a minimum that pairs
+    less of the view and is more than 10 cm off; restarted from nearby starts, the loop is
+    within 1 cm of the truth and pairs more."""
+    scene, motion = room
+    store = KeyframeStore()
+    T_a = motion.pose_cam(t)
+    T_b = T_a @ make_pose(so3_exp([0.0, 0.05, 0.0]), [0.05, 0.0, 0.08])
+    a, fa = _keyframe(store, scene, T_a, t, 8)
+    b, fb = _keyframe(store, scene, T_b, t + 30.0, 9)
+    T_true = invert_pose(T_a) @ T_b
+    shift = np.eye(4)
+    shift[axis, 3] = 0.22
+    guess = T_true @ shift
+    single, _ = verify_depth(
+        b,
+        fb,
+        a,
+        fa,
+        guess,
+        CONFIG.loops.model_copy(update={"depth_restart_m": 0.0}),
+        CONFIG.icp.icp,
+    )
+    loop, why = verify_depth(b, fb, a, fa, guess, CONFIG.loops, CONFIG.icp.icp)
+    assert loop is not None, why
+    assert _error(T_true, loop.T_match_from_query)[0] < 0.01
+    if single is not None:
+        assert _error(T_true, single.T_match_from_query)[0] > 0.10
+        assert loop.icp_overlap > single.icp_overlap
+
+
 def test_views_of_different_walls_are_not_a_loop(room) -> None:
     scene, motion = room
     store = KeyframeStore()
