@@ -280,15 +280,14 @@ def _print_info(summary: dict) -> None:
     console.print(f"  reference trajectory: {'yes' if summary['reference_trajectory'] else 'no'}")
 
 
-def _parse_blackouts(values: list[str]) -> tuple[tuple[float, float], ...]:
-    out = []
-    for v in values:
-        try:
-            start, length = (float(x) for x in v.split(":"))
-        except ValueError:
-            _fail(f"--blackout takes START:SECONDS, e.g. 20:3, not {v!r}")
-        out.append((start, length))
-    return tuple(out)
+def _parse_spans(values: list[str], option: str) -> tuple[tuple[float, float], ...]:
+    from iloco.sources.base import SourceError
+    from iloco.sources.sim import time_spans
+
+    try:
+        return tuple(span for v in values for span in time_spans(v, option))
+    except SourceError as err:
+        _fail(str(err))
 
 
 def _parse_size(value: str, option: str) -> tuple[int, int]:
@@ -315,6 +314,12 @@ def simulate_command(
     blackout: list[str] = typer.Option(
         [], "--blackout", help="START:SECONDS with the camera covered (repeatable)."
     ),
+    kidnap: list[str] = typer.Option(
+        [],
+        "--kidnap",
+        help="START:SECONDS with the camera covered and the IMU off while the phone is "
+        "carried >= 2 m away and turned >= 90 deg (repeatable).",
+    ),
     start: int = typer.Option(
         0, "--start", help="Start variant: another start pose in the same scene."
     ),
@@ -340,6 +345,7 @@ def simulate_command(
     - `iloco simulate room-loop --duration 60 --out room.mcap`
     - `iloco simulate fast-turns --duration 20 --timing app --seed 3 --out fast.mcap`
     - `iloco simulate textureless --blackout 10:3 --out blind.mcap`
+    - `iloco simulate room-loop --kidnap 30:3 --timing app --out kidnapped.mcap`
     - `iloco simulate room-loop --exact-gyro --out kind.mcap`
     """
     from rich.progress import Progress
@@ -352,7 +358,8 @@ def simulate_command(
             duration=duration,
             seed=seed,
             timing=timing,
-            blackouts=_parse_blackouts(blackout),
+            blackouts=_parse_spans(blackout, "--blackout"),
+            kidnaps=_parse_spans(kidnap, "--kidnap"),
             start_variant=start,
             colour_size=_parse_size(size, "--size"),
             depth_size=_parse_size(depth_size, "--depth-size"),

@@ -460,15 +460,29 @@ class Motion:
     yaw_peak: float
     seed: int
     lever_arm: float = 0.01
+    #: Kidnaps, ``(start, seconds, carried)`` on the session clock: over those seconds the
+    #: phone is carried ``carried`` seconds of walk further (back, when negative) than
+    #: walking would take it (smoothly: :meth:`walk_time`).
+    carries: tuple[tuple[float, float, float], ...] = ()
     _speed: _SpeedProfile = field(init=False, repr=False)
     _keypoints: list = field(default_factory=list, repr=False)
     _rand: dict = field(default_factory=dict, repr=False)
 
     # --- closed-form pose ---------------------------------------------------------------
+    def walk_time(self, t: ArrayLike) -> FloatArray:
+        """Where along the walk (s of walking) the phone is at session time ``t``: ``t``
+        itself, plus what each carry has skipped (a degree-7 smoothstep over its seconds, so
+        that the pose stays smooth to its third derivative and the IMU stays finite)."""
+        t = np.asarray(t, dtype=float)
+        w = t.copy()
+        for start, seconds, carried in self.carries:
+            w = w + carried * _smoothstep((t - start) / seconds)
+        return w
+
     def _pose_arrays(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
         """R_world_from_cam (N, 3, 3) and camera position (N, 3) at times t (N,)."""
         st, r = self.style, self._rand
-        t = np.asarray(t, dtype=float)
+        t = self.walk_time(t)
         s, v = self._speed.eval(t)
         m = v / st.speed  # 1 when walking at full speed, 0 when standing
         xy = self.path.position(s)

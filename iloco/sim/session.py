@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from iloco.geometry import rotation_angle
 from iloco.recording import SessionWriter
 from iloco.sim.imu import COREMOTION_RESIDUAL, app_stamps, frame_times, synthesize_imu
 from iloco.sim.motion import Motion, make_motion
@@ -45,6 +46,11 @@ class SimOptions:
     depth_size: tuple[int, int] = (320, 180)
     timing: str = "capture"
     blackouts: tuple[tuple[float, float], ...] = ()
+    #: (start, seconds): the camera covered and the IMU off while the phone is carried at
+    #: least :data:`KIDNAP_MOVE_M` away and turned :data:`KIDNAP_TURN_DEG`, back to a place
+    #: it walked through before (:func:`plan_carries`), so that only a global
+    #: relocalisation finds it again.
+    kidnaps: tuple[tuple[float, float], ...] = ()
     start_variant: int = 0
     stationary: float = 1.5
     imu_rate: float = 100.0
@@ -71,9 +77,18 @@ class SimOptions:
             raise ValueError(f"timing must be capture or app, not {self.timing!r}")
         if self.duration <= 0 or self.fps <= 0:
             raise ValueError("duration and fps must be positive")
-        for start, length in self.blackouts:
-            if length <= 0 or start < 0:
-                raise ValueError(f"blackout {start}:{length} must start >= 0 and last > 0 s")
+        for what, spans in (("blackout", self.blackouts), ("kidnap", self.kidnaps)):
+            for start, length in spans:
+                if length <= 0 or start < 0:
+                    raise ValueError(f"{what} {start}:{length} must start >= 0 and last > 0 s")
+
+
+#: How far a kidnap carries the phone at least: beyond what re-tracking against recent frames
+#: or the IMU could bridge.
+KIDNAP_MOVE_M = 2.0
+KIDNAP_TURN_DEG = 90.0
+#: The walk is searched back for the place a kidnap ends in steps of this (s).
+_KIDNAP_STEP_S = 0.5
 
 
 #: What a session's metadata says of its rotationRate (``gyro_model``), by ``gyro_residual``.
@@ -109,6 +124,40 @@ def _lap_time(option: float, scenario_default: float | None) -> float | None:
     return None if option == 0 else float(option)
 
 
+def plan_carries(
+    motion: Motion, kidnaps: tuple[tuple[float, float], ...]
+) -> list[dict[str, float]]:
+    """Sets ``motion.carries`` so that each kidnap ends at the latest place *earlier* along
+    the walk (in :data:`_KIDNAP_STEP_S` steps) at least :data:`KIDNAP_MOVE_M` from where it
+    began and turned :data:`KIDNAP_TURN_DEG` from it: the phone is carried back to somewhere
+    it has seen, and walks on from there, so that a relocalisation has a map to find itself
+    in. Returns what each kidnap did, for the session's metadata."""
+    carries: list[tuple[float, float, float]] = []
+    done = []
+    for start, seconds in sorted(kidnaps):
+        w_end = float(motion.walk_time(start + seconds))
+        for back in np.arange(_KIDNAP_STEP_S, w_end + 1e-9, _KIDNAP_STEP_S):
+            motion.carries = (*carries, (start, seconds, -float(back)))
+            T0, T1 = motion.pose_cam(np.array([start, start + seconds]))
+            moved = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+            turned = float(np.degrees(rotation_angle(T0[:3, :3].T @ T1[:3, :3])))
+            if moved >= KIDNAP_MOVE_M and turned >= KIDNAP_TURN_DEG:
+                break
+        else:
+            motion.carries = tuple(carries)
+            raise ValueError(
+                f"kidnap {start}:{seconds}: no place earlier along the walk is "
+                f"{KIDNAP_MOVE_M} m away and {KIDNAP_TURN_DEG} deg round from there"
+            )
+        carries.append((start, seconds, -float(back)))
+        done.append(
+            {"start_s": start, "seconds": seconds, "carried_back_s": float(back),
+             "moved_m": moved, "turned_deg": turned}
+        )  # fmt: skip
+    motion.carries = tuple(carries)
+    return done
+
+
 def plan_session(options: SimOptions) -> SimSession:
     scene_name, motion_scenario, lap_time = SCENARIOS[options.scenario]
     scene = build_scene(scene_name, seed=options.seed, texture_set="test")
@@ -137,6 +186,8 @@ def plan_session(options: SimOptions) -> SimSession:
         "camera": "rear wide camera, OpenCV axes; R_cam_from_dev as in the iPhone spec",
         "lever_arm_m": float(motion.lever_arm),
     }
+    if options.kidnaps:
+        metadata["kidnaps"] = plan_carries(motion, options.kidnaps)
     return SimSession(
         options,
         scene,
@@ -150,6 +201,14 @@ def plan_session(options: SimOptions) -> SimSession:
 
 def _in_blackout(t: float, blackouts: tuple[tuple[float, float], ...]) -> bool:
     return any(start <= t < start + length for start, length in blackouts)
+
+
+def _imu_off(t: np.ndarray, kidnaps: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Which IMU samples a kidnap silences (the phone in a pocket, its motion app paused)."""
+    off = np.zeros(len(t), dtype=bool)
+    for start, length in kidnaps:
+        off |= (t >= start) & (t < start + length)
+    return off
 
 
 #: Sub-exposure renders are spaced so that the picture moves at most this far between them.
@@ -185,7 +244,7 @@ def render_frames(plan: SimSession) -> Iterator[RenderedFrame]:
     w, h = o.colour_size
     for i, tc in enumerate(plan.frame_t):
         T = truth.T_world_from_cam[i]
-        if _in_blackout(float(tc), o.blackouts):
+        if _in_blackout(float(tc), o.blackouts + o.kidnaps):
             colour = np.clip(rng.normal(2.0, 2.0, (h, w, 3)), 0, 255).astype(np.uint8)
             depth = np.full((o.depth_size[1], o.depth_size[0]), np.nan, np.float32)
             confidence = np.zeros(depth.shape, np.uint8)
@@ -224,13 +283,15 @@ def write_session(
         video_stamp = stamps.video_send_t
         # The server drops the timer's repeats of a sample; the recording holds what it keeps.
         keep = np.concatenate([[True], np.diff(stamps.imu_index) != 0])
+        keep &= ~_imu_off(imu.t[stamps.imu_index], o.kidnaps)
         imu_stamp, imu_index = stamps.imu_send_t[keep], stamps.imu_index[keep]
         plan.metadata["video_time_offset_s"] = float(np.mean(video_stamp - frame_t))
         plan.metadata["imu_time_offset_s"] = float(np.mean(imu_stamp - imu.t[imu_index]))
         plan.metadata["camera_imu_offset_s"] = stamps.mean_offset
     else:
         video_stamp = frame_t
-        imu_stamp, imu_index = imu.t, np.arange(len(imu))
+        on = ~_imu_off(imu.t, o.kidnaps)
+        imu_stamp, imu_index = imu.t[on], np.arange(len(imu))[on]
         plan.metadata.update(
             video_time_offset_s=0.0, imu_time_offset_s=0.0, camera_imu_offset_s=0.0
         )

@@ -31,7 +31,7 @@ def cache_dir() -> Path:
 
 #: Options added after sessions were first cached, at the value that draws what was drawn
 #: before them: left out of the key at that value, so that those sessions stay valid.
-_LATER_OPTIONS = {"gyro_residual": False, "lap_time": -1.0}
+_LATER_OPTIONS = {"gyro_residual": False, "lap_time": -1.0, "kidnaps": ()}
 
 
 def cache_key(sim: object) -> str:
@@ -60,6 +60,9 @@ def sim_options(scenario: str, **options) -> SimOptions:
     for key, value in options.items():
         if isinstance(value, list):  # from YAML: a config.yaml's source options
             options[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    for key in ("blackouts", "kidnaps"):
+        if isinstance(options.get(key), str):  # from the command line: START:SECONDS,...
+            options[key] = time_spans(options[key], f"sim:{scenario}: {key}")
     if isinstance(options.get("gyro_residual"), str):  # from the command line
         what = f"sim:{scenario}: gyro_residual"
         options["gyro_residual"] = yes_no(options["gyro_residual"], what)
@@ -67,6 +70,22 @@ def sim_options(scenario: str, **options) -> SimOptions:
         return SimOptions(scenario=scenario, **options)
     except (TypeError, ValueError) as err:
         raise SourceError(f"sim:{scenario}: {err}") from None
+
+
+def time_spans(text: str, what: str) -> tuple[tuple[float, float], ...]:
+    """``"30:2"`` or ``"30:2,50:1"``: (start, seconds) spans, as ``--blackout`` takes them."""
+    spans = []
+    for part in text.replace(";", ",").split(","):
+        start, sep, seconds = part.strip().partition(":")
+        try:
+            if not sep:
+                raise ValueError
+            spans.append((float(start), float(seconds)))
+        except ValueError:
+            raise SourceError(
+                f"{what} takes START:SECONDS[,START:SECONDS...], not {text!r}"
+            ) from None
+    return tuple(spans)
 
 
 def resolved_sim_options(scenario: str, **options) -> dict:

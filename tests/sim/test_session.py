@@ -94,6 +94,40 @@ def test_blackout_covers_the_camera_and_the_imu_goes_on(tmp_path):
     assert len(imu_in_dark) == 50
 
 
+@pytest.mark.parametrize("timing", ["capture", "app"])
+def test_a_kidnap_carries_the_phone_away_blind_and_without_imu(tmp_path, timing):
+    """Camera covered and IMU silent for the kidnap's second; the phone comes out of it at
+    least 2 m away and turned 90 deg, at a place it walked through before (a relocalisation
+    has something to find), along a motion still smooth (a carried phone's speed)."""
+    options = SimOptions(
+        duration=9.0, seed=5, timing=timing, stationary=0.0, lap_time=0.0, fps=10.0,
+        kidnaps=((7.0, 1.0),), colour_size=(160, 90), depth_size=(80, 45), blur_samples=1,
+    )  # fmt: skip
+    write_session(options, tmp_path / "k.mcap")
+    reader = SessionReader(tmp_path / "k.mcap")
+    events = list(reader.events())
+    (kidnap,) = reader.metadata["kidnaps"]
+    assert kidnap["moved_m"] >= 2.0 and kidnap["turned_deg"] >= 90.0
+    t0 = options.clock_origin
+    frames = [e for e in events if isinstance(e, RgbdFrame)]
+    dark = [f for f in frames if np.isnan(f.depth).all()]
+    assert len(dark) == 10 and len(frames) == 90
+    imu_t = np.array([e.t for e in events if isinstance(e, ImuSample)])
+    lag = 0.1 if timing == "app" else 0.0  # send stamps trail capture
+    assert not np.any((imu_t >= t0 + 7.0 + lag) & (imu_t < t0 + 8.0))
+    # (the app's timer repeats some samples, which the server drops: ~80 a second are left)
+    assert np.sum(imu_t < t0 + 7.0) >= 500 and np.sum(imu_t >= t0 + 8.0 + lag) >= 60
+    ref = reader.reference()
+    i0, i1 = np.searchsorted(ref.timestamps - t0, [7.0 - 1e-6, 8.0 - 1e-6])
+    moved = np.linalg.norm(ref.poses[i1, :3, 3] - ref.poses[i0, :3, 3])
+    assert moved == pytest.approx(kidnap["moved_m"], abs=0.15)
+    # Back where it was about carried_back_s before, within the walk's sway.
+    then = np.searchsorted(ref.timestamps - t0, 8.0 - kidnap["carried_back_s"] - 1e-6)
+    assert np.linalg.norm(ref.poses[i1, :3, 3] - ref.poses[then, :3, 3]) < 0.1
+    speed = np.linalg.norm(np.diff(ref.poses[:, :3, 3], axis=0), axis=1) * options.fps
+    assert speed.max() < 15.0
+
+
 def test_sessions_are_deterministic_by_seed():
     a = next(render_frames(plan_session(SimOptions(duration=1.0, seed=7))))
     b = next(render_frames(plan_session(SimOptions(duration=1.0, seed=7))))
@@ -109,6 +143,8 @@ def test_bad_options_are_refused():
         SimOptions(timing="late")
     with pytest.raises(ValueError, match="blackout"):
         SimOptions(blackouts=((1.0, 0.0),))
+    with pytest.raises(ValueError, match="kidnap"):
+        SimOptions(kidnaps=((-1.0, 2.0),))
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="needs SIGKILL")

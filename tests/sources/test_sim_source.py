@@ -26,3 +26,15 @@ def test_sim_source_rejects_unknown_options(tmp_path, monkeypatch):
         open_source("sim:room-loop", speed=3)
     with pytest.raises(SourceError, match="unknown scenario"):
         open_source("sim:moon", duration=1.0)
+
+
+def test_blackouts_and_kidnaps_come_as_start_seconds_spans_from_the_command_line():
+    from iloco.sources.sim import sim_options
+
+    sim = sim_options("room-loop", blackouts="10:2", kidnaps="30:3, 50:1.5")
+    assert sim.blackouts == ((10.0, 2.0),) and sim.kidnaps == ((30.0, 3.0), (50.0, 1.5))
+    for bad in ("30", "30:x", "a:3"):
+        with pytest.raises(SourceError, match="kidnaps takes START:SECONDS"):
+            sim_options("room-loop", kidnaps=bad)
+    with pytest.raises(SourceError, match="kidnap"):
+        sim_options("room-loop", kidnaps="-1:3")
