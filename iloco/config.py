@@ -93,6 +93,9 @@ class SmootherConfig(_Model):
     kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     #: "auto": from the source (simulator, EuRoC, iPhone); or one of the named IMUs.
     imu: Literal["auto", "sim", "euroc", "iphone"] = "auto"
+    #: IMU samples further apart than this (s) mean it was off: the gap is not integrated
+    #: (:mod:`iloco.backend.smoother`, "IMU gaps"). Phones send at 50-200 Hz.
+    max_imu_gap_s: float = Field(0.5, gt=0)
     #: Every front-end keyframe is a smoother keyframe, and so is the first frame this long
     #: (s) after the last one: 10 Hz whatever the camera's rate (30 Hz simulator, 60 Hz Stray).
     keyframe_interval_s: float = Field(0.1, gt=0)
@@ -232,6 +235,23 @@ class LoopClosingConfig(_Model):
     depth_only: bool = True
 
 
+class RelocalisationConfig(_Model):
+    """Losing track for longer than re-tracking bridges, and finding the map again
+    (:mod:`iloco.slam.relocalisation`)."""
+
+    #: Off: a long loss is bridged by the IMU's guess alone, and stays in it.
+    enabled: bool = True
+    #: The front end not tracking for this long (s) is a loss re-tracking did not bridge.
+    lost_after_s: float = Field(1.0, gt=0)
+    #: The pose graph's odometry across such a loss is this loose (rad, m: standard
+    #: deviations): what the IMU (if it was on) carried over it is a guess, and a loop from
+    #: the stretch after it to the map moves the whole stretch where the map has it.
+    free_sigma: tuple[float, float] = (1.0, 10.0)
+    #: Tracking back but not yet relocalised this long (s): stop saying "relocalising" (the
+    #: stretch goes on in the IMU's guess; a later loop may still join it to the map).
+    give_up_after_s: float = Field(30.0, gt=0)
+
+
 class SourceConfig(_Model):
     """What the run read: the source as given (a path, ``KIND:PATH`` or ``sim:SCENARIO``) and
     its own options, complete where the source knows them all (a ``sim:`` source's
@@ -261,6 +281,7 @@ class SlamConfig(_Model):
     pose_graph: PoseGraphConfig = PoseGraphConfig()
     keyframes: KeyframeStoreConfig = KeyframeStoreConfig()
     loops: LoopClosingConfig = LoopClosingConfig()
+    relocalisation: RelocalisationConfig = RelocalisationConfig()
     workers: WorkersConfig = WorkersConfig()
     #: The RGB-D visual odometry (``mode: vo``, and the fused mode's front end with colour).
     vo: RgbdVoConfig = Field(default_factory=RgbdVoConfig)

@@ -26,6 +26,9 @@ class TrackingState(str, Enum):
     LOST = "lost"
     #: Tracking came back (against the last keyframe) after being lost.
     RECOVERED = "recovered"
+    #: After a loss re-tracking could not bridge, a loop found the map again: from this
+    #: estimate on the poses are in the map's frame (:mod:`iloco.slam.relocalisation`).
+    RELOCALISED = "relocalised"
 
 
 @dataclass(frozen=True, eq=False)

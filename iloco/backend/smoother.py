@@ -12,6 +12,13 @@ closures do not come here: they need old states, which live in :mod:`iloco.backe
 when the next sample arrives, over ``t_{k+1} - t_k``; a keyframe at ``t`` in between takes the
 pending sample up to ``t``, and the sample continues after it.
 
+**IMU gaps.** Samples more than ``max_imu_gap_s`` apart mean the IMU was off (a phone in a
+pocket, its motion app paused): the sample before the gap says nothing of it, so it is not
+held across it. The keyframe interval that holds a gap has no IMU factor; its states are
+joined loosely instead (pose by ``GAP_POSE_SIGMA``, velocity by a prior of
+``GAP_VELOCITY_SIGMA``, bias by its random walk), and the front end's measurement, if any,
+places the new keyframe. The IMU carries on from the sample after the gap.
+
 **Frames.** Relative poses come in the camera frame (``T_prevcam_from_cam``) and are moved to
 the device (IMU) frame with the extrinsics: ``T_dev_from_cam @ Z @ T_cam_from_dev``, their
 covariance with the adjoint of ``T_dev_from_cam`` (GTSAM's right perturbations, ``(omega, v)``).
@@ -47,6 +54,11 @@ ROTATION_GATE = 25.9
 TIME_TOLERANCE = 1e-6
 #: The accelerometer half of a gyro-bias prior (m/s^2): so loose that it says nothing.
 FREE_ACCEL_BIAS_SIGMA = 100.0
+#: Across an IMU gap: how loosely the keyframes on either side are joined (rad, m) and the
+#: velocity after it is known (m/s, about zero): nothing was measured, a carried phone may be
+#: anywhere a few metres off.
+GAP_POSE_SIGMA = (1.0, 10.0)
+GAP_VELOCITY_SIGMA = 2.0
 
 
 def robust_noise(
@@ -117,6 +129,7 @@ class VisualInertialSmoother:
         kernel: str | None = "cauchy",
         compute_covariance: bool = False,
         initial_from_relative: bool = True,
+        max_imu_gap_s: float = 0.5,
     ) -> None:
         if not lag > 0:
             raise ValueError(f"lag must be positive, got {lag}")
@@ -153,6 +166,11 @@ class VisualInertialSmoother:
         self._latest: KeyframeState | None = None
         self._estimate = gtsam.Values()  # the window's current estimate
         self.duplicates = 0  # samples dropped for not being newer than the last one
+        #: Samples further apart than this (s) are an IMU gap (see the module docstring).
+        self.max_imu_gap_s = float(max_imu_gap_s)
+        self.imu_gaps = 0  # gaps seen
+        self._gap_in_interval = False  # the open keyframe interval holds a gap
+        self._sample_dt = 0.01  # the latest spacing of two samples (s)
 
     # --- state ---------------------------------------------------------------------------
     @property
@@ -257,6 +275,10 @@ class VisualInertialSmoother:
             self.duplicates += 1  # the app may send one sample twice
             return
         if self._pending is not None and self._cursor is not None:
+            if sample.t - self._pending.t > self.max_imu_gap_s:
+                self.imu_gaps += 1
+            else:
+                self._sample_dt = sample.t - self._pending.t
             self._integrate_to(sample.t)
         self._pending = sample
 
@@ -293,14 +315,18 @@ class VisualInertialSmoother:
             self._integrate_to(t)
         if self._cursor is None or self._cursor < t - TIME_TOLERANCE:
             raise ValueError(f"no IMU up to the keyframe at {t} (integrated to {self._cursor})")
-        if self._pim.deltaTij() <= 0.0:
+        gap = self._gap_in_interval
+        if self._pim.deltaTij() <= 0.0 and not gap:
             raise ValueError(f"no IMU between the keyframes at {t_prev} and {t}")
 
         prev = self._latest
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(
-            gtsam.CombinedImuFactor(X(i - 1), V(i - 1), X(i), V(i), B(i - 1), B(i), self._pim)
-        )
+        if gap:
+            graph.push_back(self._gap_factors(i, t - t_prev))
+        else:
+            graph.add(
+                gtsam.CombinedImuFactor(X(i - 1), V(i - 1), X(i), V(i), B(i - 1), B(i), self._pim)
+            )
         node_sigma = self.params.gyro_bias_node_sigma(t - t_prev, self.gravity_removed)
         if node_sigma is not None:
             # The corrected rate's residual is mean-reverting (Gauss-Markov): the walk alone
@@ -329,9 +355,12 @@ class VisualInertialSmoother:
             ):
                 graph.add(factor)
         self._queued = []
-        nav = self._pim.predict(self._nav(prev), self._bias(prev))
+        if gap:  # nothing measured the gap: the guess stands still, the measurement places it
+            nav = gtsam.NavState(self._nav(prev).pose(), np.zeros(3))
+        else:
+            nav = self._pim.predict(self._nav(prev), self._bias(prev))
         pose = nav.pose()
-        if relative is not None and self.initial_from_relative:
+        if relative is not None and (self.initial_from_relative or gap):
             # iSAM2 takes one Gauss-Newton step per update, and the robust kernel weighs the
             # new factor by its residual at this first guess. From the IMU's prediction a
             # second ahead a good relative pose can sit far off: EuRoC's static start with
@@ -341,7 +370,7 @@ class VisualInertialSmoother:
             # measurement's, unless its rotation disagrees with the gyro's (a gross outlier,
             # which then starts from the IMU and meets its kernel at once).
             measured = self._estimate.atPose3(X(ref)).compose(Z_dev)
-            if self._rotation_agrees(pose, measured, cov_dev):
+            if gap or self._rotation_agrees(pose, measured, cov_dev):
                 pose = measured
         values = gtsam.Values()
         values.insert(X(i), pose)
@@ -351,7 +380,34 @@ class VisualInertialSmoother:
         self._count = i + 1
         self._update(graph, values, i)
         self._pim.resetIntegrationAndSetBias(self._bias(self._latest))
+        self._gap_in_interval = False
         return self._latest
+
+    def _gap_factors(self, i: int, dt: float) -> gtsam.NonlinearFactorGraph:
+        """What joins keyframe ``i`` to the one before across an IMU gap: loose pose and
+        velocity (nothing measured them), the bias by its random walk over ``dt``."""
+        graph = gtsam.NonlinearFactorGraph()
+        rot, trans = GAP_POSE_SIGMA
+        pose_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rot] * 3 + [trans] * 3))
+        graph.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(), pose_noise))
+        graph.add(
+            gtsam.PriorFactorVector(
+                V(i), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, GAP_VELOCITY_SIGMA)
+            )
+        )
+        walk = np.concatenate(
+            [
+                np.diag(self._pim_params.getBiasAccCovariance()),
+                np.diag(self._pim_params.getBiasOmegaCovariance()),
+            ]
+        )
+        bias_noise = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(walk * max(dt, 1e-3)))
+        graph.add(
+            gtsam.BetweenFactorConstantBias(
+                B(i - 1), B(i), gtsam.imuBias.ConstantBias(), bias_noise
+            )
+        )
+        return graph
 
     def _to_device(self, T_rel: ArrayLike, cov: ArrayLike) -> tuple[gtsam.Pose3, FloatArray]:
         """A camera-frame relative pose and its covariance in the device (IMU) frame."""
@@ -388,7 +444,12 @@ class VisualInertialSmoother:
             T, v = nav.pose().matrix(), np.asarray(nav.velocity(), dtype=float)
         else:
             T, v = latest.T_world_from_dev.copy(), latest.v_world.copy()
-        if t is not None and self._pending is not None and t > self._cursor:
+        if (
+            t is not None
+            and self._pending is not None
+            and t > self._cursor
+            and t - self._pending.t <= self.max_imu_gap_s  # not held over an IMU gap
+        ):
             # The open sample's part up to t, stepped here: integrating it into a copy of the
             # preintegration cost a pickle round trip (0.18 ms, the back end's largest cost
             # per frame); the step is the same model (the force through J(w dt)).
@@ -444,6 +505,14 @@ class VisualInertialSmoother:
     # --- internals -----------------------------------------------------------------------
     def _integrate_to(self, t: float) -> None:
         assert self._pending is not None and self._cursor is not None
+        if t - self._pending.t > self.max_imu_gap_s:
+            # The IMU stopped: the last sample holds for its own spacing, not over the gap.
+            end = min(t, self._pending.t + self._sample_dt)
+            if end > self._cursor and self._pim is not None:
+                self._integrate(self._pim, self._pending, end - self._cursor)
+            self._cursor = max(self._cursor, t)
+            self._gap_in_interval = self._pim is not None
+            return
         dt = t - self._cursor
         if dt > 0.0 and self._pim is not None:
             self._integrate(self._pim, self._pending, dt)

@@ -123,6 +123,7 @@ class LoopCloser:
         self._pending: list[VerifiedLoop] = []  # detections waiting for confirmation
         self._confirmed_queries: set[int] = set()
         self._last_confirmed_t = -np.inf
+        self._before: int | None = None  # the keyframe's relocalise_before
         self.stats = CloserStats()
 
     def handle(self, method: str, args: tuple):
@@ -151,8 +152,12 @@ class LoopCloser:
         return out
 
     # --- one keyframe ----------------------------------------------------------------------
-    def keyframe(self, index: int) -> list[VerifiedLoop]:
-        """Keyframe ``index`` is in the store: the loops confirmed by it (often none)."""
+    def keyframe(self, index: int, relocalise_before: int | None = None) -> list[VerifiedLoop]:
+        """Keyframe ``index`` is in the store: the loops confirmed by it (often none).
+        ``relocalise_before``: the tracker lost the map and started its own at this keyframe;
+        every keyframe before it is a candidate, however recent (``min_age_s`` keeps the
+        tracker's own recent past out; this is not it)."""
+        self._before = relocalise_before
         kf = self.store[index]
         if not kf.has_images:
             return []
@@ -208,9 +213,12 @@ class LoopCloser:
         self.stats.queries += 1
         t_max = kf.t - cfg.min_age_s
         excluded = set(kf.covisible)
+        before = self._before
 
         def exclude(entry: int) -> bool:
-            return entry in excluded or self.store[entry].t > t_max
+            if entry in excluded:
+                return True
+            return self.store[entry].t > t_max and (before is None or entry >= before)
 
         matches = self.database.query(bow, max_results=50, exclude=exclude)
         if not matches:

@@ -461,11 +461,22 @@ class RgbdOdometry:
 
         attempt = _Attempt(self._kf, invert_pose(self._kf.T_world_from_kf) @ T_pred)
         self._track_vision(prep, attempt, T_pred, guide, trusted)
-        if attempt.track is None and self.has_fallback and prep.frame.depth is not None:
+        # Lost longer than re-initialising waits, the prediction is seconds old: depth ICP
+        # from it settles on whatever wall is near (a kidnapped phone "recovered" 2.6 m and
+        # 95 deg off), so only vision may bring tracking back then.
+        stale = self._lost_since is not None and t - self._lost_since > cfg.reinit_after
+        if (
+            attempt.track is None
+            and self.has_fallback
+            and prep.frame.depth is not None
+            and not stale
+        ):
             attempt.track, why = self._track_fallback(prep, attempt.kf, attempt.T_kf_from_pred)
             attempt.checked_fallback = attempt.track is not None
             if attempt.track is None:
                 attempt.reasons.append(why)
+        elif attempt.track is None and stale:
+            attempt.reasons.append("fallback: the prediction is stale")
         kf, track = attempt.kf, attempt.track
         if (
             cfg.degenerate_mean_at_once

@@ -161,7 +161,8 @@ class LiveStatus:
         def opt(v: float | None, fmt: str) -> str:
             return "-" if v is None else format(v, fmt)
 
-        colour = {"ok": "green", "lost": "red", "recovered": "yellow"}.get(s["state"], "cyan")
+        colours = {"ok": "green", "lost": "red", "recovered": "yellow", "relocalised": "magenta"}
+        colour = colours.get(s["state"], "cyan")
         state = f"[{colour}]{s['state']}[/]" + (f" ({s['phase']})" if s["phase"] else "")
         table.add_row("time", f"{s['t_s']:.1f} s")
         table.add_row(

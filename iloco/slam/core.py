@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -63,6 +64,7 @@ from iloco.slam.keyframe_fusion import KeyframeFusion
 from iloco.slam.loop_closing import LoopClosing
 from iloco.slam.outputs import FrameLog, trajectory_meta, world_frame
 from iloco.slam.records import TRACKED, FrameRecord
+from iloco.slam.relocalisation import LOST, RELOCALISING, Relocalisation
 from iloco.slam.startup import start_state
 from iloco.slam.stats import Stats
 from iloco.slam.timing import FrameTiming
@@ -136,6 +138,11 @@ class Slam:
         self.loops: LoopClosing | None = None
         if cfg.loops.enabled and self.keyframes.images is not None:
             self.loops = self._loop_closing()
+        #: Long losses and relocalisation (None when off).
+        self.reloc: Relocalisation | None = None
+        if cfg.relocalisation.enabled:
+            self.reloc = Relocalisation(cfg.relocalisation)
+        self._loops_seen = 0  # accepted loops the relocalisation has been told of
         #: What sinks may read (:class:`iloco.view.SlamView`).
         self.view = SlamReadModel(self)
         self.fusion = KeyframeFusion(cfg.smoother, self.T_dev_from_cam, self.stats)
@@ -190,9 +197,11 @@ class Slam:
                 out = self._warm_up(FrameRecord(event.t, est, capture), clock)
             else:
                 self.timing.refine(event.t)
+                said = self._relocalisation_frame(capture - self.timing.offset_s, est)
                 out = self._fuse(FrameRecord(event.t, est, capture, event), clock)
                 T_odom_cam = invert_pose(self.log.T_map_from_odom) @ out.T_world_from_cam
                 self.fusion.restart_live(out.t, T_odom_cam @ self._T_cam_from_dev)
+                out = self._relocalisation_state(out, said)
             fused = out.info.get("phase") == "fused"
             self.view.frame_placed(out.T_world_from_cam, est.T_world_from_cam if fused else None)
             clock["back_end_ms"] = 1e3 * (time.perf_counter() - t_back)
@@ -232,6 +241,44 @@ class Slam:
 
     def keyframe_times(self) -> list[float]:
         return [k.t for k in self.fusion.keyframes]
+
+    # --- long losses -----------------------------------------------------------------------
+    def _relocalisation_frame(self, t: float, est: PoseEstimate) -> TrackingState | None:
+        """The relocalisation's bookkeeping for a frame at ``t`` (IMU clock): loops accepted
+        since, their solution, the loss; the state the frame's estimate says (None: the
+        front end's)."""
+        reloc, loops = self.reloc, self.loops
+        if reloc is None:
+            return None
+        if loops is not None:
+            accepted = loops.accepted_loops
+            for loop in accepted[self._loops_seen :]:
+                m, q = loop["match"], loop["query"]
+                if reloc.crosses(m, q):
+                    jump = self._relocalise(m, q, np.asarray(loop["T_match_from_query"]))
+                    reloc.relocalised(t, (m, q), jump)
+            self._loops_seen = len(accepted)
+        return reloc.frame(t, est.state, est.keyframe)
+
+    def _relocalise(self, m: int, q: int, T_m_from_q_cam: FloatArray) -> float:
+        """The online correction from a relocalising loop at once: the map's pose of the old
+        keyframe ``m``, the loop, the new keyframe ``q``'s odometry pose. Returns how far it
+        moved the online pose (m)."""
+        T_m_q = self.T_dev_from_cam @ T_m_from_q_cam @ self._T_cam_from_dev
+        T_map_q = self.graph.pose(m) @ T_m_q
+        T = T_map_q @ invert_pose(self._keyframe_odometry_pose(q))
+        before = self.log.T_map_from_odom @ self._keyframe_odometry_pose(q)
+        self.loops.T_map_from_odom = T
+        self.log.T_map_from_odom = T
+        return float(np.linalg.norm(T_map_q[:3, 3] - before[:3, 3]))
+
+    def _relocalisation_state(self, out: PoseEstimate, said: TrackingState | None) -> PoseEstimate:
+        if said is None and (self.reloc is None or self.reloc.state != RELOCALISING):
+            return out
+        info = dict(out.info)
+        if self.reloc is not None and self.reloc.state == RELOCALISING:
+            info["relocalising"] = True
+        return replace(out, state=said or out.state, info=info)
 
     # --- the warm-up and the start -------------------------------------------------------
     def _front_end(self, frame: RgbdFrame) -> Odometry:
@@ -334,6 +381,8 @@ class Slam:
         pose ``T_world_from_dev`` (the smoother's, as the keyframe is new)."""
         self.graph.add_keyframe(index, t, T_world_from_dev)
         self.graph.keyframe_made(index)
+        if self.reloc is not None and self.feed is not None and self.reloc.keyframe_is_free(index):
+            self.feed.free(index, self.reloc.free_covariance())
         est = rec.estimate
         measured_from = [] if est.ref_t is None else [est.ref_t, *(a.ref_t for a in est.anchors)]
         T_world_cam = T_world_from_dev @ self.T_dev_from_cam
@@ -341,7 +390,8 @@ class Slam:
         self.keyframes.add(index, t, rec.stamp, T_world_cam, frame, est.snapshot, measured_from)
         if self.loops is not None:
             self.loops.gravity_aligned = not self.gravity_removed
-            self.loops.keyframe_made(index)
+            before = self.reloc.relocalise_before if self.reloc is not None else None
+            self.loops.keyframe_made(index, before)
             self.log.T_map_from_odom = self.loops.T_map_from_odom
 
     def _loop_closing(self) -> LoopClosing:
@@ -395,7 +445,9 @@ class Slam:
         if T_wd is None:
             return None
         T_wc = self.log.T_map_from_odom @ T_wd @ self.T_dev_from_cam
-        out = PoseEstimate(event.t, T_wc, TrackingState.OK, info={"phase": "imu"})
+        lost = self.reloc is not None and self.reloc.state == LOST
+        state = TrackingState.LOST if lost else TrackingState.OK
+        out = PoseEstimate(event.t, T_wc, state, info={"phase": "imu"})
         self.stats.add_imu_estimate(1e3 * (time.perf_counter() - start))
         return out
 
@@ -463,6 +515,10 @@ class Slam:
             **self.stats.counts(),
             "pose_graph_loops": self.graph.num_loops,
             "loops": self.loops.report() if self.loops is not None else {"enabled": False},
+            "relocalisation": (
+                self.reloc.report() if self.reloc is not None else {"enabled": False}
+            ),
+            "imu_gaps": self.smoother.imu_gaps if self.smoother is not None else 0,
             "pose_graph_constraints": self.graph.num_constraints,
             "workers": {"pose_graph": self.graph.worker.stats.as_dict()},
             **front_end_report(self._front),

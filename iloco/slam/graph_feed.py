@@ -57,6 +57,7 @@ class GraphFeed:
         self._done = 0  # pose-graph odometry added up to this keyframe
         self._smoothed: tuple[int, FloatArray] | None = None  # the last keyframe read so
         self._relative_cov: dict[int, FloatArray] = {}  # j -> cov(j-1, j), until it is used
+        self._free: dict[int, FloatArray] = {}  # j -> the loose cov(j-1, j) of a long loss
         #: Further constraints (the local map's), until odometry reaches both keyframes.
         self._constraints: list[tuple[int, int, FloatArray, FloatArray]] = []
 
@@ -67,6 +68,11 @@ class GraphFeed:
         if index - 1 in sm.window():
             self._relative_cov[index] = sm.relative(index - 1, index)[1]
         self.flush()
+
+    def free(self, index: int, cov: FloatArray) -> None:
+        """The odometry into keyframe ``index`` crosses a long loss: ``cov`` (loose), not
+        the smoother's, whatever the IMU made of it (:mod:`iloco.slam.relocalisation`)."""
+        self._free[int(index)] = np.asarray(cov, dtype=float)
 
     def add_constraint(self, i: int, j: int, T_i_from_j: FloatArray, cov: FloatArray) -> None:
         """A further constraint between keyframes ``i`` and ``j``, added to the graph once the
@@ -99,6 +105,9 @@ class GraphFeed:
             A_j = self._smoothed_pose(j, window)
             T_ij = invert_pose(A_i) @ A_j
             cov = self._relative_cov.pop(j, None)
+            free = self._free.pop(j, None)
+            if free is not None:
+                cov = free if cov is None else free + cov
             if cov is None:  # not measured: loosely
                 rot, trans = UNMEASURED_COV
                 cov = np.diag([rot] * 3 + [trans] * 3)

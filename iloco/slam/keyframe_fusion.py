@@ -89,6 +89,7 @@ class KeyframeFusion:
             T_dev_from_cam=self.T_dev_from_cam,
             lag=self.config.lag_s,
             kernel=None if self.config.kernel == "none" else self.config.kernel,
+            max_imu_gap_s=self.config.max_imu_gap_s,
         )
         state = smoother.initialise(
             start.t0,

@@ -107,11 +107,12 @@ class LoopClosing:
         self._seen: dict[int, FloatArray] = {}  # keyframe positions at the last move
 
     # --- requests --------------------------------------------------------------------------
-    def keyframe_made(self, index: int) -> None:
+    def keyframe_made(self, index: int, relocalise_before: int | None = None) -> None:
         """Keyframe ``index`` is in the store: asked about when it has pictures; the loops
-        due by now applied."""
+        due by now applied. ``relocalise_before``: the Slam is relocalising, and every
+        keyframe before this one (the map before the loss) is a candidate, however recent."""
         if self.store[index].has_images:
-            self.worker.ask(index, "keyframe", index)
+            self.worker.ask(index, "keyframe", index, relocalise_before)
         self._apply(self.worker.due(index))
         self._follow_graph()
 
@@ -276,6 +277,11 @@ class LoopClosing:
             if rec.accepted and key in removed and not rec.event["removed"]:
                 rec.event["removed"] = True
                 rec.event["chi2_after"] = removed[key]
+
+    @property
+    def accepted_loops(self) -> list[dict]:
+        """Every loop that went into the graph, in order (their ``run.json`` events)."""
+        return [r.event for r in self.state.records if r.accepted]
 
     def report(self) -> dict:
         """``run.json``'s loop section."""

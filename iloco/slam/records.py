@@ -19,7 +19,12 @@ from iloco.types import RgbdFrame
 FloatArray = NDArray[np.float64]
 
 #: The front end's states whose poses the start and the time offset use.
-TRACKED = (TrackingState.OK, TrackingState.RECOVERED, TrackingState.INITIALISING)
+TRACKED = (
+    TrackingState.OK,
+    TrackingState.RECOVERED,
+    TrackingState.INITIALISING,
+    TrackingState.RELOCALISED,
+)
 
 
 @dataclass

@@ -14,6 +14,7 @@ from iloco.backend.smoother import VisualInertialSmoother, pose_covariance
 from iloco.geometry import invert_pose, rotation_angle, se3_exp
 from iloco.sim.imu import ImuNoise, synthesize_imu, to_imu_samples
 from iloco.sim.motion import make_motion
+from iloco.types import ImuSample
 
 RATE = 100.0
 EVERY = 10  # one keyframe every 10 IMU samples: 10 Hz
@@ -49,6 +50,8 @@ def _run(
     seed: int = 0,
     kernel: str | None = "cauchy",
     exact_poses: bool = False,
+    imu_gap: tuple[float, float] | None = None,
+    max_imu_gap_s: float = 0.5,
 ) -> Run:
     """Feed the smoother a simulated walk: IMU, and camera-frame relative poses at 10 Hz.
 
@@ -62,12 +65,15 @@ def _run(
     T_dev_from_cam = invert_pose(motion.T_cam_from_dev)
     T_wc = T_wd @ T_dev_from_cam
     samples = to_imu_samples(rec, kind)
+    if imu_gap is not None:  # the IMU off: no samples at all
+        samples = [s for s in samples if not imu_gap[0] < s.t < imu_gap[1]]
     sm = VisualInertialSmoother(
         SIM_PHONE,
         gravity_removed=kind == "app",
         T_dev_from_cam=T_dev_from_cam,
         lag=3.0,
         kernel=kernel,
+        max_imu_gap_s=max_imu_gap_s,
     )
     sr, st = (SIGMA_ROT, SIGMA_POS) if rel_noise else (1e-4, 1e-4)
     kf = np.arange(0, len(rec) + 1, EVERY)
@@ -280,3 +286,38 @@ def test_measurements_between_earlier_keyframes_hold_the_chain_too() -> None:
     refinements arrive), between keyframes already in the window: they hold it as well."""
     bare, late = _chain_with_anchors(False), _chain_with_anchors(True, late=True)
     assert late < 0.4 * bare, (bare, late)
+
+
+def _braking_then_gap(max_imu_gap_s: float) -> tuple[VisualInertialSmoother, list]:
+    """1 s at 1 m/s decelerating at 0.5 m/s^2 (IMU alone, 10 Hz keyframes), then the IMU
+    off for 2 s, then 0.5 s still: a pocketed phone. Gravity-removed samples, 100 Hz."""
+    sm = VisualInertialSmoother(SIM_PHONE, gravity_removed=True, max_imu_gap_s=max_imu_gap_s)
+    sm.initialise(0.0, np.eye(4), v_world=(1.0, 0.0, 0.0), sigma_velocity=0.01)
+    states = []
+    for k in range(1, 351):
+        t = k / RATE
+        if 1.0 < t < 3.0:
+            continue
+        accel = (-0.5, 0.0, 0.0) if t <= 1.0 else (0.0, 0.0, 0.0)
+        sm.add_imu(ImuSample(t, np.zeros(3), np.asarray(accel), gravity_removed=True))
+        if k % EVERY == 0 and (t <= 1.0 or t > 3.05):
+            states.append(sm.add_keyframe(t))
+    return sm, states
+
+
+def test_an_imu_gap_is_not_integrated_and_says_it_knows_nothing_of_it() -> None:
+    """The last sample before the gap is not held over it (held, its braking over 2 s is
+    integrated as if measured); across the gap the smoother claims nothing, metres of
+    position sigma, so that a pose graph or a loop may place what comes after."""
+    sm, states = _braking_then_gap(0.5)
+    held, held_states = _braking_then_gap(1e9)
+    assert sm.imu_gaps == 1 and held.imu_gaps == 0
+    before, after = 10, 15  # the keyframes at 1.0 s (before the gap) and at 3.5 s
+    x = [s.T_world_from_dev[0, 3] for s in (states[before - 1], states[after - 1])]
+    assert abs(x[1] - x[0]) < 0.05, x  # nothing measured the gap: it stands still
+    x_held = [s.T_world_from_dev[0, 3] for s in (held_states[before - 1], held_states[after - 1])]
+    assert x_held[1] - x_held[0] < -0.2, x_held  # 2 s more of braking: back it goes
+    sigma = np.sqrt(np.diag(sm.relative(before, after)[1])[3:])
+    sigma_held = np.sqrt(np.diag(held.relative(before, after)[1])[3:])
+    # The gap factor's 10 m, where the held sample's IMU-alone integration claims ~1 m.
+    assert sigma.min() > 5.0 and sigma.min() > 5.0 * sigma_held.max(), (sigma, sigma_held)
