@@ -38,6 +38,9 @@ class PoseGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
         params.relinearizeSkip = 10  # a chain needs no relinearising check at every keyframe
+        # QR, as the smoother: a relocalisation's free odometry (metres of sigma beside the
+        # first keyframe's 0.1 mm prior) left Cholesky "indeterminate" (a test holds it).
+        params.setFactorization("QR")
         self._isam = gtsam.ISAM2(params)
         self._prior_sigmas = prior_sigmas
         self._times: dict[int, float] = {}

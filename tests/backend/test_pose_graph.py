@@ -8,7 +8,7 @@ import pytest
 from iloco.backend.imu_params import SIM_PHONE
 from iloco.backend.pose_graph import PoseGraph
 from iloco.backend.smoother import VisualInertialSmoother, pose_covariance
-from iloco.geometry import invert_pose, make_pose
+from iloco.geometry import invert_pose, make_pose, so3_exp
 from iloco.sim.imu import synthesize_imu, to_imu_samples
 from iloco.sim.motion import make_motion
 
@@ -131,3 +131,26 @@ def test_smoother_odometry_builds_the_graph_of_every_keyframe() -> None:
     assert len(traj) == len(kf) > len(sm.window())  # the graph keeps what the smoother forgot
     err = np.linalg.norm(traj.positions - T_wd[kf][:, :3, 3], axis=1)
     assert err.max() < 1e-3
+
+
+def test_a_free_edge_lets_one_loop_move_the_whole_stretch_after_it() -> None:
+    """A kidnap: the odometry into keyframe 10 is free (1 rad, 10 m) and its guess is 2.5 m
+    and 90 deg off; one loop from keyframe 14 to keyframe 4 (the truth: the same place)
+    moves keyframes 10-19 rigidly onto the truth, and the graph's tight priors beside the
+    free edge leave it solvable (a Cholesky factorisation found it indeterminate)."""
+    graph = PoseGraph()
+    tight = pose_covariance(1e-3, 1e-3)
+    truth = [make_pose(t=[float(k % 10), 0.0, 0.0]) for k in range(20)]  # two passes
+    kidnap = make_pose(so3_exp([0.0, 0.0, np.pi / 2]), [1.5, 2.0, 0.0])
+    guess = truth[:10] + [kidnap @ T for T in truth[10:]]  # the stretch after: rigidly off
+    for k, T in enumerate(guess):
+        graph.add_keyframe(k, float(k), T)
+    for k in range(19):
+        cov = pose_covariance(1.0, 10.0) if k + 1 == 10 else tight
+        graph.add_odometry(k, k + 1, invert_pose(guess[k]) @ guess[k + 1], cov)
+    graph.optimise()
+    graph.add_loop(4, 14, invert_pose(truth[4]) @ truth[14], pose_covariance(0.01, 0.01), None)
+    graph.optimise(iterations=5)
+    moved = graph.trajectory().poses
+    for k in range(20):
+        assert np.linalg.norm(moved[k, :3, 3] - truth[k][:3, 3]) < 0.01, k
