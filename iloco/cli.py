@@ -462,6 +462,12 @@ def run_command(
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
     no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
+    save_map: Path | None = typer.Option(
+        None, "--save-map", help="Write the session's map there (keyframes, pictures, poses)."
+    ),
+    load_map: Path | None = typer.Option(
+        None, "--load-map", help="Find the session in this saved map; poses in its frame."
+    ),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -514,7 +520,10 @@ def run_command(
             progress.update(task, t=f"{t - first[0]:.1f} s")
 
         try:
-            result = run_source(src, mode, out, progress=update, config=slam_config, sinks=sinks)
+            result = run_source(
+                src, mode, out, progress=update, config=slam_config, sinks=sinks,
+                save_map=save_map, load_map=_read_map_or_none(load_map),
+            )  # fmt: skip
         except (SourceError, ValueError) as err:
             _fail(str(err))
     states = result.summary["tracking_states"]
@@ -527,9 +536,37 @@ def run_command(
         console.print(f"camera-IMU time offset {1e3 * fused['time_offset_applied_s']:.1f} ms")
     if result.evaluation is not None:
         print_evaluation(result.evaluation, console)
+    found = (result.summary.get("fused") or {}).get("saved_map", {})
+    if found.get("loaded"):
+        where = f"at {found['found_at']:.2f} s" if found["found"] else "not found: own frame"
+        console.print(f"in the loaded map: {where}")
+    saved = result.summary.get("map")
+    if saved is not None and saved.get("saved"):
+        console.print(
+            f"map: {saved['keyframes']} keyframes in {saved['saved']} "
+            f"({saved['bytes'] / 1e6:.1f} MB)"
+        )
+    elif saved is not None:
+        console.print(f"[yellow]no map saved: {saved['why']}[/]")
     console.print(f"outputs in {out}/")
     if viewer and "web" in viewer.split(","):
         _keep_web_viewer()
+
+
+def _read_map_or_none(path: Path | None):
+    """The saved map at ``path``, or None (and one line saying why) when it cannot be used:
+    the session goes on without it."""
+    if path is None:
+        return None
+    from iloco.maps import MapError, read_map
+
+    try:
+        saved = read_map(path)
+    except MapError as err:
+        err_console.print(f"[bold yellow]map not loaded:[/] {err}; going on without it")
+        return None
+    console.print(f"map: {len(saved.keyframes)} keyframes from {path}")
+    return saved
 
 
 def _keep_web_viewer() -> None:

@@ -150,17 +150,7 @@ class KeyframeImages:
                 f"keyframe {index}: its pictures could not be written: {self.failed[index]}"
             )
         with np.load(self.path(index)) as data:
-            k = data["intrinsics"]
-            colour = None
-            if "colour_png" in data:
-                colour = cv2.imdecode(data["colour_png"], cv2.IMREAD_UNCHANGED)[:, :, ::-1].copy()
-            return RgbdFrame(
-                t=float(data["t"]),
-                intrinsics=Intrinsics(*[float(v) for v in k[:4]], int(k[4]), int(k[5])),
-                colour=colour,
-                depth=data["depth"] if "depth" in data else None,
-                confidence=data["confidence"] if "confidence" in data else None,
-            )
+            return frame_from_pictures(data)
 
     def flush(self) -> None:
         """Wait until every queued picture is on disk."""
@@ -206,26 +196,48 @@ class KeyframeImages:
 
     def _write(self, index: int, frame: RgbdFrame) -> None:
         colour, K = self._shrunk(frame)
-        arrays: dict[str, np.ndarray] = {"t": np.array(frame.t), "intrinsics": _intrinsics(K)}
-        if colour is not None:
-            level = [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
-            ok, png = cv2.imencode(".png", np.ascontiguousarray(colour[:, :, ::-1]), level)
-            if not ok:
-                raise OSError("PNG encoding of the colour failed")
-            arrays["colour_png"] = png.reshape(-1)
-        for name in ("depth", "confidence"):
-            value = getattr(frame, name)
-            if value is not None:
-                arrays[name] = np.asarray(value)
+        shrunk = RgbdFrame(frame.t, K, colour, frame.depth, frame.confidence)
         path = self.path(index)
         partial = path.with_suffix(".partial.npz")
-        np.savez(partial, **arrays)
+        np.savez(partial, **picture_arrays(shrunk, self.png_level))
         partial.replace(path)
         self.bytes_written += path.stat().st_size
 
 
-def _intrinsics(K: Intrinsics) -> np.ndarray:
-    return np.array([K.fx, K.fy, K.cx, K.cy, K.width, K.height], dtype=float)
+def picture_arrays(frame: RgbdFrame, png_level: int = 1) -> dict[str, np.ndarray]:
+    """A frame's pictures as the keyframe store (and a saved map) keeps them: colour as
+    PNG, depth and confidence as they are, its time and intrinsics (arrays for ``np.savez``)."""
+    K = frame.intrinsics
+    arrays: dict[str, np.ndarray] = {
+        "t": np.array(frame.t),
+        "intrinsics": np.array([K.fx, K.fy, K.cx, K.cy, K.width, K.height], dtype=float),
+    }
+    if frame.colour is not None:
+        level = [cv2.IMWRITE_PNG_COMPRESSION, png_level]
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(frame.colour[:, :, ::-1]), level)
+        if not ok:
+            raise OSError("PNG encoding of the colour failed")
+        arrays["colour_png"] = png.reshape(-1)
+    for name in ("depth", "confidence"):
+        value = getattr(frame, name)
+        if value is not None:
+            arrays[name] = np.asarray(value)
+    return arrays
+
+
+def frame_from_pictures(data) -> RgbdFrame:
+    """The frame :func:`picture_arrays` kept (``data``: what ``np.load`` gives of them)."""
+    k = data["intrinsics"]
+    colour = None
+    if "colour_png" in data:
+        colour = cv2.imdecode(data["colour_png"], cv2.IMREAD_UNCHANGED)[:, :, ::-1].copy()
+    return RgbdFrame(
+        t=float(data["t"]),
+        intrinsics=Intrinsics(*[float(v) for v in k[:4]], int(k[4]), int(k[5])),
+        colour=colour,
+        depth=data["depth"] if "depth" in data else None,
+        confidence=data["confidence"] if "confidence" in data else None,
+    )
 
 
 class KeyframeStore:

@@ -17,6 +17,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -161,6 +162,7 @@ class SlamLoop:
         metadata: dict,
         reference: Trajectory | None = None,
         extra: dict | None = None,
+        on_finished: Callable[[Estimator], dict | None] | None = None,
     ) -> RunResult:
         """Write every output file of ``iloco run`` into ``out_dir`` and end the sinks.
 
@@ -218,6 +220,8 @@ class SlamLoop:
                 plot_evaluation(
                     evaluation, files.eval_plot, up=up_axis(metadata), labels=("reference", mode)
                 )
+        if on_finished is not None:  # what needs the estimator still open (a saved map)
+            summary.update(on_finished(estimator) or {})
         write_json(files.summary, summary)
         online = estimator.online_trajectory()
         self.sinks.finish(Finished(online, trajectory, reference, summary))
@@ -235,8 +239,14 @@ def run_source(
     config=None,
     sinks: list[Sink] | None = None,
     prefetch: bool = True,
+    save_map: str | Path | None = None,
+    load_map=None,
 ) -> RunResult:
     """Run ``mode``'s front end over every event of ``source``; write the outputs.
+
+    ``save_map``: write the session's map there (:mod:`iloco.maps`; the fused mode only);
+    ``load_map``: a :class:`~iloco.maps.SavedMap` to find the session in and report its
+    poses in (and, with ``save_map``, to extend).
 
     ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
     ``config``: the fused mode's :class:`iloco.config.SlamConfig`; ``sinks`` watch every step
@@ -251,6 +261,10 @@ def run_source(
         spec, options = opened_as or (source.name, {})
         config = config.model_copy(update={"source": SourceConfig(spec=spec, options=options)})
     estimator = as_estimator(front_end or make_front_end(mode, source.metadata, config))
+    if load_map is not None:
+        if not hasattr(estimator, "load_map"):
+            raise ValueError(f"--load-map needs the fused mode, not {mode}")
+        estimator.load_map(load_map)
     loop = SlamLoop(estimator, mode, sinks, config)
     for event in _events(source, estimator, prefetch):
         loop.step(event)
@@ -258,7 +272,35 @@ def run_source(
             progress(event.t)
     if reference is None:
         reference = source.reference()
-    return loop.finish(out_dir, source.name, source.metadata, reference)
+    keep = None if save_map is None else partial(_save_map, Path(save_map), source)
+    return loop.finish(out_dir, source.name, source.metadata, reference, on_finished=keep)
+
+
+def _save_map(path: Path, source: Source, estimator: Estimator) -> dict:
+    """``run.json``'s ``map``: the session's keyframes written as a saved map."""
+    from iloco.maps import session_map, write_map
+
+    store = getattr(estimator, "keyframes", None)
+    if store is None or not len(store):
+        return {"map": {"saved": None, "why": "only the fused mode keeps keyframes"}}
+    loops = getattr(estimator, "loops", None)
+    vocabulary = getattr(getattr(loops, "closer", None), "vocabulary", None)
+    if store.images is not None:
+        store.images.flush()
+    saved = session_map(
+        store, {"name": source.name, "source": str(getattr(source, "path", source.name))},
+        vocabulary=getattr(vocabulary, "id", None),
+        previous=getattr(estimator, "saved_map", None),
+        T_map_from_session=getattr(estimator, "T_map_from_session", None),
+    )  # fmt: skip
+    write_map(path, saved)
+    pictures = sum(k.pictures is not None for k in saved.keyframes)
+    return {
+        "map": {
+            "saved": str(path), "keyframes": len(saved.keyframes), "with_pictures": pictures,
+            "bytes": path.stat().st_size,
+        }
+    }  # fmt: skip
 
 
 #: Threads that prepare frames ahead, where the front end allows several: two kept the

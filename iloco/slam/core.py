@@ -143,6 +143,13 @@ class Slam:
         if cfg.relocalisation.enabled:
             self.reloc = Relocalisation(cfg.relocalisation)
         self._loops_seen = 0  # accepted loops the relocalisation has been told of
+        #: A saved map to find the session in (:meth:`load_map`), and, once found, what moves
+        #: the poses this Slam emits (its fused world; the front end's while warming up)
+        #: into the map's frame.
+        self.map_reloc = None
+        self.T_map_from_session: FloatArray | None = None
+        self._found_in_warmup = False
+        self._announce_map = False
         #: What sinks may read (:class:`iloco.view.SlamView`).
         self.view = SlamReadModel(self)
         self.fusion = KeyframeFusion(cfg.smoother, self.T_dev_from_cam, self.stats)
@@ -185,6 +192,7 @@ class Slam:
         front = self._front_end(event)
         hint = self._rotation_hint(capture) if self.hint.taken_by(front) else None
         est = front.process(event) if hint is None else front.process(event, rotation_hint=hint)
+        found_now = self._look_in_map(est)
         t_back, cpu_back = time.perf_counter(), time.thread_time()
         clock["front_end_ms"] = 1e3 * (t_back - start)
         clock["front_end_cpu_ms"] = 1e3 * (cpu_back - cpu_start)
@@ -202,6 +210,9 @@ class Slam:
                 T_odom_cam = invert_pose(self.log.T_map_from_odom) @ out.T_world_from_cam
                 self.fusion.restart_live(out.t, T_odom_cam @ self._T_cam_from_dev)
                 out = self._relocalisation_state(out, said)
+            if found_now:
+                self._map_found(est, out)
+            out = self._in_map(out)
             fused = out.info.get("phase") == "fused"
             self.view.frame_placed(out.T_world_from_cam, est.T_world_from_cam if fused else None)
             clock["back_end_ms"] = 1e3 * (time.perf_counter() - t_back)
@@ -241,6 +252,39 @@ class Slam:
 
     def keyframe_times(self) -> list[float]:
         return [k.t for k in self.fusion.keyframes]
+
+    # --- a saved map -----------------------------------------------------------------------
+    def load_map(self, saved) -> None:
+        """Find this session in ``saved`` (:class:`iloco.maps.SavedMap`) and report its poses
+        in the map's frame from then on (:mod:`iloco.loop.map_relocaliser`)."""
+        from iloco.loop.map_relocaliser import MapRelocaliser
+
+        cfg = self.config
+        self.saved_map = saved
+        self.map_reloc = MapRelocaliser(saved, cfg.loops, cfg.vo, cfg.icp.icp)
+
+    def _look_in_map(self, est: PoseEstimate | None) -> bool:
+        """A front-end keyframe looked up in the saved map: whether it found the session."""
+        reloc = self.map_reloc
+        if reloc is None or reloc.found or est is None or est.snapshot is None:
+            return False
+        return reloc.snapshot(est.snapshot)
+
+    def _map_found(self, est: PoseEstimate, out: PoseEstimate) -> None:
+        """Found in the map at this frame: what moves the poses emitted now into it."""
+        T_map_cam = self.map_reloc.T_map_from_world @ est.T_world_from_cam
+        self.T_map_from_session = T_map_cam @ invert_pose(out.T_world_from_cam)
+        self._found_in_warmup = not self.fusing
+        self._announce_map = True
+
+    def _in_map(self, out: PoseEstimate) -> PoseEstimate:
+        if self.T_map_from_session is None:
+            return out
+        state = out.state
+        if self._announce_map:
+            self._announce_map, state = False, TrackingState.RELOCALISED
+        T = self.T_map_from_session @ out.T_world_from_cam
+        return replace(out, T_world_from_cam=T, state=state)
 
     # --- long losses -----------------------------------------------------------------------
     def _relocalisation_frame(self, t: float, est: PoseEstimate) -> TrackingState | None:
@@ -322,6 +366,9 @@ class Slam:
         if start is None:
             return None
         self._T_world_from_fe, self.init_info = start.T_world_from_fe, start.info
+        if self._found_in_warmup:  # found in the front end's world: now emitted in the fused
+            self.T_map_from_session = self.T_map_from_session @ invert_pose(start.T_world_from_fe)
+            self._found_in_warmup = False
         first, vo = frames[start.first], getattr(self._front, "mode", None) == "vo"
         state = self.fusion.begin(start, first, imu[start.imu_from :], self.imu_params, vo)
         self.feed = GraphFeed(self.graph, self.smoother, self.fusion.keyframes, cfg.pose_graph)
@@ -447,6 +494,8 @@ class Slam:
         T_wc = self.log.T_map_from_odom @ T_wd @ self.T_dev_from_cam
         lost = self.reloc is not None and self.reloc.state == LOST
         state = TrackingState.LOST if lost else TrackingState.OK
+        if self.T_map_from_session is not None:
+            T_wc = self.T_map_from_session @ T_wc
         out = PoseEstimate(event.t, T_wc, state, info={"phase": "imu"})
         self.stats.add_imu_estimate(1e3 * (time.perf_counter() - start))
         return out
@@ -471,7 +520,17 @@ class Slam:
         """What was emitted for the frames, causally (see the module docstring)."""
         start, fixed = self.timing.offset_start_s, self.config.time_offset.fixed_s
         meta = self._meta("online", start)
-        return self.log.online_trajectory(self._T_world_from_fe, start, fixed, meta)
+        online = self.log.online_trajectory(self._T_world_from_fe, start, fixed, meta)
+        return self._trajectory_in_map(online)
+
+    def _trajectory_in_map(self, trajectory: Trajectory) -> Trajectory:
+        """In the saved map's frame where the session was found in one (all of it)."""
+        T = self.T_map_from_session
+        if T is None or not len(trajectory):
+            return trajectory
+        if self._found_in_warmup:  # never fused: the front end's world is the one emitted
+            return trajectory.transformed(T @ self._T_world_from_fe)
+        return trajectory.transformed(T)
 
     def finish(self) -> None:
         """End of the stream: start fusion if it never did, take the whole session's time
@@ -504,7 +563,8 @@ class Slam:
         if not self.log.fused:
             return self.online_trajectory()
         meta = self._meta("final (pose graph)", self.offset_s)
-        return self.log.final_trajectory(self.fusion.keyframes, self.graph, self.offset_s, meta)
+        final = self.log.final_trajectory(self.fusion.keyframes, self.graph, self.offset_s, meta)
+        return self._trajectory_in_map(final)
 
     def summary(self) -> dict:
         return {
@@ -519,9 +579,20 @@ class Slam:
                 self.reloc.report() if self.reloc is not None else {"enabled": False}
             ),
             "imu_gaps": self.smoother.imu_gaps if self.smoother is not None else 0,
+            "saved_map": self._map_report(),
             "pose_graph_constraints": self.graph.num_constraints,
             "workers": {"pose_graph": self.graph.worker.stats.as_dict()},
             **front_end_report(self._front),
+        }
+
+    def _map_report(self) -> dict:
+        if self.map_reloc is None:
+            return {"loaded": False}
+        T = self.T_map_from_session
+        return {
+            "loaded": True,
+            **self.map_reloc.report(),
+            "T_map_from_session": None if T is None else T.round(9).tolist(),
         }
 
     def timings(self) -> dict:
