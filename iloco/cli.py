@@ -831,6 +831,9 @@ def serve_command(
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
     no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
+    load_map: Path | None = typer.Option(
+        None, "--load-map", help="Find each session in this saved map; poses in its frame."
+    ),
 ) -> None:
     """Receive the iLoco app's streams, run the SLAM on them live, and record each session.
 
@@ -901,7 +904,10 @@ def serve_command(
 
     print_connect_help(server_config, console.print)
     try:
-        runner = LiveRunner(server_config, mode, slam_config, make_sinks=sinks_for)
+        runner = LiveRunner(
+            server_config, mode, slam_config, make_sinks=sinks_for,
+            saved_map=_read_map_or_none(load_map),
+        )  # fmt: skip
         runner.start()
     except OSError as err:
         _fail(f"cannot listen on {host}:{video_port}/{imu_port}: {err}")

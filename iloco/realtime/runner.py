@@ -81,8 +81,11 @@ class LiveRunner:
         make_sinks: Callable[[LiveSession], list[Sink]] | None = None,
         reference: Trajectory | None = None,
         out: Path | None = None,
+        saved_map=None,
     ) -> None:
         server.live = True
+        #: A saved map (:class:`iloco.maps.SavedMap`) every session is found in.
+        self.saved_map = saved_map
         self.config = server
         self.mode = mode
         self.slam_config = slam_config
@@ -168,6 +171,8 @@ class LiveRunner:
         config = configured(self.slam_config, self.mode, live.metadata)
         config = config.model_copy(update={"source": SourceConfig(spec="live phone session")})
         odometry = make_front_end(self.mode, live.metadata, config)
+        if self.saved_map is not None and hasattr(odometry, "load_map"):
+            odometry.load_map(self.saved_map)
         sinks = self.make_sinks(live) if self.make_sinks is not None else []
         loop = SlamLoop(odometry, self.mode, sinks, config)
         for sink in sinks:

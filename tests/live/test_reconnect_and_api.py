@@ -151,3 +151,27 @@ def test_stopping_mid_session_closes_the_recording_and_writes_the_outputs(simula
     summary = json.loads((result.out_dir / "run.json").read_text())
     assert summary["events"]["imu"] == result.live["imu_in"] > 100
     assert (result.out_dir / "trajectory.tum").exists()
+
+
+def test_a_live_session_is_found_in_a_saved_map(simulated, tmp_path):
+    """``iloco serve --load-map``: the map of an offline run of the session, then the same
+    session streamed live: found in the map, and its poses reported there."""
+    from iloco.maps import read_map
+    from iloco.run import run_source
+    from iloco.sources.registry import open_source
+
+    path = simulated("room-loop", **SIM)
+    saved_path = tmp_path / "room.ilocomap"
+    run_source(open_source(path), "fused", tmp_path / "offline", save_map=saved_path)
+    saved = read_map(saved_path)
+    truth = SessionReader(path)
+    runner = LiveRunner(server_config(tmp_path / "sessions"), "fused", saved_map=saved)
+    with runner:
+        thread, _, failed = stream_in_background(
+            runner.video_port, runner.imu_port, events_between(truth), 1.0
+        )
+        results = runner.run(sessions=1, timeout=60)
+        thread.join(60)
+    assert not failed and len(results) == 1 and results[0].run is not None
+    found = json.loads((results[0].out_dir / "run.json").read_text())["fused"]["saved_map"]
+    assert found["loaded"] and found["found"], found
