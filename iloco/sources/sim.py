@@ -60,6 +60,9 @@ def sim_options(scenario: str, **options) -> SimOptions:
     for key, value in options.items():
         if isinstance(value, list):  # from YAML: a config.yaml's source options
             options[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+    for key in ("colour_size", "depth_size"):
+        if isinstance(options.get(key), str):  # from the command line: 480x270 (or 480,270)
+            options[key] = picture_size(options[key], f"sim:{scenario}: {key}")
     for key in ("blackouts", "kidnaps"):
         if isinstance(options.get(key), str):  # from the command line: START:SECONDS,...
             options[key] = time_spans(options[key], f"sim:{scenario}: {key}")
@@ -70,6 +73,18 @@ def sim_options(scenario: str, **options) -> SimOptions:
         return SimOptions(scenario=scenario, **options)
     except (TypeError, ValueError) as err:
         raise SourceError(f"sim:{scenario}: {err}") from None
+
+
+def picture_size(text: str, what: str) -> tuple[int, int]:
+    """``"480x270"`` (or ``"480,270"``, ``"[480, 270]"``): a picture's width and height."""
+    parts = text.strip().strip("[]()").replace("x", ",").replace("X", ",").split(",")
+    try:
+        w, h = (int(p.strip()) for p in parts)
+        if w <= 0 or h <= 0:
+            raise ValueError
+    except ValueError:
+        raise SourceError(f"{what} takes WIDTHxHEIGHT, e.g. 480x270, not {text!r}") from None
+    return w, h
 
 
 def time_spans(text: str, what: str) -> tuple[tuple[float, float], ...]:

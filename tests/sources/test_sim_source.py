@@ -38,3 +38,13 @@ def test_blackouts_and_kidnaps_come_as_start_seconds_spans_from_the_command_line
             sim_options("room-loop", kidnaps=bad)
     with pytest.raises(SourceError, match="kidnap"):
         sim_options("room-loop", kidnaps="-1:3")
+
+
+def test_picture_sizes_come_as_width_x_height_from_the_command_line():
+    from iloco.sources.sim import sim_options
+
+    sim = sim_options("room-loop", colour_size="480x270", depth_size="[240, 135]")
+    assert sim.colour_size == (480, 270) and sim.depth_size == (240, 135)
+    for bad in ("480", "480x", "0x270", "axb"):
+        with pytest.raises(SourceError, match="colour_size takes WIDTHxHEIGHT"):
+            sim_options("room-loop", colour_size=bad)
