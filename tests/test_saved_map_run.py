@@ -5,6 +5,7 @@ map's frame, and a corrupt map costs one line and nothing else."""
 from __future__ import annotations
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from typer.testing import CliRunner
 
 from iloco.cli import app
 from iloco.eval.associate import matched_pair
-from iloco.maps import read_map
+from iloco.maps import MAP_VERSION, read_map
 from iloco.trajectory_io import read_tum
 
 runner = CliRunner()
@@ -62,10 +63,36 @@ def test_a_second_run_finds_itself_in_the_map_and_reports_its_poses_there(saved)
     assert np.sqrt(np.mean(np.sum((a.positions - b.positions) ** 2, axis=1))) < 0.01
 
 
+def _spoilt(path, kind: str, bad) -> None:
+    if kind == "truncated":
+        bad.write_bytes(path.read_bytes()[:5000])
+    elif kind == "random bytes":
+        bad.write_bytes(np.random.default_rng(3).integers(0, 255, 20000, np.uint8).tobytes())
+    else:  # another version of the format
+        with zipfile.ZipFile(path) as src, zipfile.ZipFile(bad, "w") as dst:
+            for item in src.infolist():
+                raw = src.read(item)
+                if item.filename == "header.json":
+                    raw = json.dumps({**json.loads(raw), "version": MAP_VERSION + 1}).encode()
+                dst.writestr(item, raw)
+
+
+@pytest.mark.parametrize("kind", ["truncated", "random bytes", "another version"])
+def test_each_kind_of_corrupt_map_is_one_line_and_no_map(saved, kind, capsys) -> None:
+    from iloco.cli import _read_map_or_none
+
+    _, folder, path = saved
+    bad = folder / f"{kind}.ilocomap"
+    _spoilt(path, kind, bad)
+    assert _read_map_or_none(bad) is None
+    said = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(said) == 1 and "map not loaded" in said[0] and "going on without it" in said[0]
+
+
 def test_a_corrupt_map_costs_one_line_and_the_run_goes_on(saved) -> None:
     session, folder, path = saved
     bad = folder / "cut.ilocomap"
-    bad.write_bytes(path.read_bytes()[:5000])
+    _spoilt(path, "truncated", bad)
     out = folder / "third"
     result = runner.invoke(app, ["run", str(session), "--out", str(out), "--load-map", str(bad)])
     assert result.exit_code == 0, result.output

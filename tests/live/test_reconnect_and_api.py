@@ -168,7 +168,7 @@ def test_a_live_session_is_found_in_a_saved_map(simulated, tmp_path):
     runner = LiveRunner(server_config(tmp_path / "sessions"), "fused", saved_map=saved)
     with runner:
         thread, _, failed = stream_in_background(
-            runner.video_port, runner.imu_port, events_between(truth), 1.0
+            runner.video_port, runner.imu_port, events_between(truth), 2.0
         )
         results = runner.run(sessions=1, timeout=60)
         thread.join(60)
