@@ -204,9 +204,12 @@ class KeyframeImages:
         self.bytes_written += path.stat().st_size
 
 
-def picture_arrays(frame: RgbdFrame, png_level: int = 1) -> dict[str, np.ndarray]:
+def picture_arrays(
+    frame: RgbdFrame, png_level: int = 1, depth_dtype: type = np.float32
+) -> dict[str, np.ndarray]:
     """A frame's pictures as the keyframe store (and a saved map) keeps them: colour as
-    PNG, depth and confidence as they are, its time and intrinsics (arrays for ``np.savez``)."""
+    PNG, depth (as ``depth_dtype``: float16, the app's own, halves a saved map's depth) and
+    confidence, its time and intrinsics (arrays for ``np.savez``)."""
     K = frame.intrinsics
     arrays: dict[str, np.ndarray] = {
         "t": np.array(frame.t),
@@ -218,10 +221,10 @@ def picture_arrays(frame: RgbdFrame, png_level: int = 1) -> dict[str, np.ndarray
         if not ok:
             raise OSError("PNG encoding of the colour failed")
         arrays["colour_png"] = png.reshape(-1)
-    for name in ("depth", "confidence"):
-        value = getattr(frame, name)
-        if value is not None:
-            arrays[name] = np.asarray(value)
+    if frame.depth is not None:
+        arrays["depth"] = np.asarray(frame.depth).astype(depth_dtype, copy=False)
+    if frame.confidence is not None:
+        arrays["confidence"] = np.asarray(frame.confidence)
     return arrays
 
 
@@ -235,7 +238,7 @@ def frame_from_pictures(data) -> RgbdFrame:
         t=float(data["t"]),
         intrinsics=Intrinsics(*[float(v) for v in k[:4]], int(k[4]), int(k[5])),
         colour=colour,
-        depth=data["depth"] if "depth" in data else None,
+        depth=data["depth"].astype(np.float32, copy=False) if "depth" in data else None,
         confidence=data["confidence"] if "confidence" in data else None,
     )
 

@@ -8,7 +8,8 @@ The file is a ZIP archive (``docs/formats.md``, "Saved maps"):
 - ``keyframes.npz``: per keyframe its session, times, ``T_map_from_cam`` (the optimised pose
   in the map's frame, OpenCV axes), intrinsics, and its features concatenated (offsets);
 - ``pictures/keyframe-NNNNNN.npz``: its pictures as the keyframe store keeps them
-  (:func:`iloco.keyframes.picture_arrays`), read when asked.
+  (:func:`iloco.keyframes.picture_arrays`; depth as float16, the app's own precision),
+  read when asked.
 
 A file this module cannot use (missing, truncated, another version, not a map) raises
 :class:`MapError` with one line that says which and why; ``iloco run`` then goes on without
@@ -279,7 +280,7 @@ def session_map(
         pictures = None
         if kf.has_images:
             try:
-                pictures = picture_arrays(store.frame(kf.index))
+                pictures = picture_arrays(store.frame(kf.index), depth_dtype=np.float16)
             except KeyError:  # its pictures could not be written: features only
                 pictures = None
         kfs.append(

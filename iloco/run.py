@@ -14,6 +14,7 @@ it emitted causally), ``timings.json`` (per frame and per stage) and ``config.ya
 from __future__ import annotations
 
 import time
+import zipfile
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -294,7 +295,8 @@ def _save_map(path: Path, source: Source, estimator: Estimator) -> dict:
         T_map_from_session=getattr(estimator, "T_map_from_session", None),
     )  # fmt: skip
     write_map(path, saved)
-    pictures = sum(k.pictures is not None for k in saved.keyframes)
+    with zipfile.ZipFile(path) as z:  # the old map's copied as well as this session's
+        pictures = sum(name.startswith("pictures/") for name in z.namelist())
     return {
         "map": {
             "saved": str(path), "keyframes": len(saved.keyframes), "with_pictures": pictures,
