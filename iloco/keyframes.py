@@ -208,7 +208,7 @@ def picture_arrays(
     frame: RgbdFrame, png_level: int = 1, depth_dtype: type = np.float32
 ) -> dict[str, np.ndarray]:
     """A frame's pictures as the keyframe store (and a saved map) keeps them: colour as
-    PNG, depth (as ``depth_dtype``: float16, the app's own, halves a saved map's depth) and
+    PNG, depth (as ``depth_dtype``; a saved map's is float16, the app's own precision) and
     confidence, its time and intrinsics (arrays for ``np.savez``)."""
     K = frame.intrinsics
     arrays: dict[str, np.ndarray] = {
