@@ -146,6 +146,7 @@ class Slam:
         #: A saved map to find the session in (:meth:`load_map`), and, once found, what moves
         #: the poses this Slam emits (its fused world; the front end's while warming up)
         #: into the map's frame.
+        self.saved_map = None
         self.map_reloc = None
         self.T_map_from_session: FloatArray | None = None
         self._found_in_warmup = False
@@ -288,9 +289,9 @@ class Slam:
 
     # --- long losses -----------------------------------------------------------------------
     def _relocalisation_frame(self, t: float, est: PoseEstimate) -> TrackingState | None:
-        """The relocalisation's bookkeeping for a frame at ``t`` (IMU clock): loops accepted
-        since, their solution, the loss; the state the frame's estimate says (None: the
-        front end's)."""
+        """The relocalisation's bookkeeping for a frame at ``t`` (IMU clock): the loops
+        accepted since (one from the new map to the old relocalises, at once), the loss; the
+        state the frame's estimate says (None: the front end's)."""
         reloc, loops = self.reloc, self.loops
         if reloc is None:
             return None
