@@ -468,6 +468,9 @@ def run_command(
     load_map: Path | None = typer.Option(
         None, "--load-map", help="Find the session in this saved map; poses in its frame."
     ),
+    mesh: bool = typer.Option(
+        False, "--mesh", help="Fuse the keyframes' depth into a 3D mesh: mesh.ply (iloco[dense])."
+    ),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -488,6 +491,7 @@ def run_command(
 
     from iloco.config import SlamConfig
     from iloco.eval.table import print_evaluation
+    from iloco.optional import MissingPart
     from iloco.run import FRONT_ENDS, run_source
     from iloco.sources import SourceError
     from iloco.sources.registry import open_source
@@ -522,9 +526,9 @@ def run_command(
         try:
             result = run_source(
                 src, mode, out, progress=update, config=slam_config, sinks=sinks,
-                save_map=save_map, load_map=_read_map_or_none(load_map),
+                save_map=save_map, load_map=_read_map_or_none(load_map), mesh=mesh,
             )  # fmt: skip
-        except (SourceError, ValueError) as err:
+        except (SourceError, ValueError, MissingPart) as err:
             _fail(str(err))
     states = result.summary["tracking_states"]
     console.print(
@@ -548,9 +552,30 @@ def run_command(
         )
     elif saved is not None:
         console.print(f"[yellow]no map saved: {saved['why']}[/]")
+    dense = result.summary.get("dense")
+    if dense is not None:
+        console.print(_dense_line(dense))
     console.print(f"outputs in {out}/")
     if viewer and "web" in viewer.split(","):
         _keep_web_viewer()
+
+
+def _dense_line(dense: dict) -> str:
+    """One line on the mesh a run made (or why it made none)."""
+    if dense.get("mesh") is None:
+        return f"[yellow]no mesh: {dense['why']}[/]"
+    line = (
+        f"mesh: {dense['triangles']:,} triangles from {dense['fused']} keyframes at "
+        f"{100 * dense['voxel_m']:.0f} cm voxels, {dense['integrate_ms_median']:.0f} ms a keyframe"
+    )
+    agree = dense.get("depth_agreement", {}).get("median_m")
+    if agree is not None:
+        line += f"; agrees with the depth to {100 * agree:.1f} cm (median)"
+    acc = dense.get("truth", {}).get("accuracy", {}).get("median_m")
+    if acc is not None:
+        comp = dense["truth"]["completeness"]["fraction"]
+        line += f"; {100 * acc:.1f} cm from the true surfaces, {100 * comp:.0f} % of them covered"
+    return line
 
 
 def _read_map_or_none(path: Path | None):
@@ -1059,6 +1084,89 @@ def demo_command(
         console.print(f"[bold]report[/]: {page}")
     if viewer and "web" in viewer.split(","):
         _keep_web_viewer()
+
+
+@app.command("mesh")
+def mesh_command(
+    run_dir: Path = typer.Argument(..., help="A run folder of iloco run (or a live session's)."),
+    out: Path = typer.Option(Path("mesh.ply"), "--out", help="The mesh: .ply, .obj or .glb."),
+    voxel: float | None = typer.Option(
+        None, "--voxel", help="Voxel edge in metres [default: the run's, 0.02]."
+    ),
+    trajectory: Path | None = typer.Option(
+        None,
+        "--trajectory",
+        help="Pose the frames with this TUM trajectory instead (e.g. a reference).",
+    ),
+    decimate: int = typer.Option(0, "--decimate", help="Simplify to about this many triangles."),
+    points: Path | None = typer.Option(
+        None, "--points", help="Also write the surface as a PLY point cloud."
+    ),
+    nerfstudio: Path | None = typer.Option(
+        None, "--nerfstudio", help="Write the fused frames for nerfstudio there (transforms.json)."
+    ),
+    colmap: Path | None = typer.Option(
+        None, "--colmap", help="Write the fused frames as a COLMAP text model there."
+    ),
+    every_m: float = typer.Option(0.1, "--every-m", help="Fuse a frame each this far of travel."),
+    every_deg: float = typer.Option(10.0, "--every-deg", help="... or each this much of turn."),
+) -> None:
+    """Fuse a finished run's depth into a 3D mesh (TSDF), posed by its trajectory.
+
+    The frames are read again from the source the run's config.yaml names. Needs the dense
+    extra: pip install 'iloco[dense]'.
+
+    **Examples**
+
+    - `iloco mesh runs/room --out room.glb`
+    - `iloco mesh runs/stray --trajectory runs/stray/reference.tum --out arkit.ply`
+    - `iloco mesh runs/room --voxel 0.01 --decimate 200000 --nerfstudio ns/ --colmap colmap/`
+    """
+    from iloco.config import load_config
+    from iloco.mapping.export import (
+        MESH_FORMATS,
+        decimated,
+        write_colmap,
+        write_mesh,
+        write_nerfstudio,
+        write_ply,
+    )
+    from iloco.mapping.from_run import mesh_from_run
+    from iloco.optional import MissingPart
+    from iloco.run_files import RunFiles
+    from iloco.sources import SourceError
+
+    if out.suffix.lower().lstrip(".") not in MESH_FORMATS:
+        _fail(f"--out must end in one of .{', .'.join(MESH_FORMATS)}, not {out.name!r}")
+    files = RunFiles(run_dir)
+    if not files.config.is_file():
+        _fail(f"{run_dir}: no config.yaml: not a run folder of iloco run")
+    config = load_config(files.config).dense
+    if voxel is not None:
+        if voxel <= 0:
+            _fail(f"--voxel must be positive, not {voxel}")
+        config = config.model_copy(update={"voxel_m": voxel})
+    try:
+        made = mesh_from_run(
+            run_dir, trajectory, config, every_m, every_deg,
+            keep_views=nerfstudio is not None or colmap is not None,
+        )  # fmt: skip
+    except (MissingPart, SourceError, ValueError, OSError) as err:
+        _fail(str(err))
+    mesh = decimated(made.mesh, decimate) if decimate else made.mesh
+    write_mesh(out, mesh)
+    console.print(
+        f"{made.frames} frames fused at {100 * config.voxel_m:g} cm voxels "
+        f"({1e3 * made.integrate_s / made.frames:.0f} ms a frame), {len(mesh):,} triangles "
+        f"extracted in {made.extract_s:.2f} s: {out}"
+    )
+    if points is not None:
+        write_ply(points, mesh, points_only=True)
+        console.print(f"point cloud: {points}")
+    if nerfstudio is not None:
+        console.print(f"nerfstudio: {write_nerfstudio(nerfstudio, made.views)}")
+    if colmap is not None:
+        console.print(f"COLMAP: {write_colmap(colmap, made.views, cloud=mesh)}")
 
 
 @app.command("report")

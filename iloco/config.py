@@ -252,6 +252,34 @@ class RelocalisationConfig(_Model):
     give_up_after_s: float = Field(30.0, gt=0)
 
 
+class DenseMapConfig(_Model):
+    """The dense map: TSDF fusion of the keyframes' depth (:mod:`iloco.mapping`, the
+    ``dense`` extra; docs/dense-map.md)."""
+
+    #: Voxel edge (m). 2 cm: the room loop's mesh within 1.5 cm of the true surfaces at
+    #: 10-20 ms a keyframe on one core (docs/dense-map.md has the measurements).
+    voxel_m: float = Field(0.02, gt=0)
+    #: The TSDF's truncation, in voxels (the LiDAR's 1-2 cm noise stays inside it).
+    truncation_voxels: float = Field(4.0, gt=0)
+    #: Depth used (m): the phone's LiDAR is trustworthy to about 4 m.
+    min_depth_m: float = Field(0.1, ge=0)
+    max_depth_m: float = Field(4.0, gt=0)
+    #: The lowest LiDAR confidence fused: 1 keeps the doubtful pixels (the floor seen at a
+    #: slant), which the averaging copes with; 2 keeps only the good ones.
+    min_confidence: int = Field(1, ge=0, le=2)
+    #: Observations a voxel needs to be surface in the mesh.
+    min_weight: float = Field(1.0, ge=0)
+    #: Voxels per block edge (the engine allocates blocks where depth lands).
+    block_resolution: int = Field(8, ge=2)
+    #: Fuse colour where the frames have it.
+    colour: bool = True
+    #: A loop moved a fused keyframe (or a point 2 m before it) by more than this many
+    #: voxels: the map is fused again from the new poses.
+    refuse_above_voxels: float = Field(0.5, ge=0)
+    #: The live map (viewer) is brought up to date this often (s).
+    update_period_s: float = Field(1.0, gt=0)
+
+
 class SourceConfig(_Model):
     """What the run read: the source as given (a path, ``KIND:PATH`` or ``sim:SCENARIO``) and
     its own options, complete where the source knows them all (a ``sim:`` source's
@@ -283,6 +311,7 @@ class SlamConfig(_Model):
     loops: LoopClosingConfig = LoopClosingConfig()
     relocalisation: RelocalisationConfig = RelocalisationConfig()
     workers: WorkersConfig = WorkersConfig()
+    dense: DenseMapConfig = DenseMapConfig()
     #: The RGB-D visual odometry (``mode: vo``, and the fused mode's front end with colour).
     vo: RgbdVoConfig = Field(default_factory=RgbdVoConfig)
     #: Depth ICP odometry (``mode: icp``, and the fused mode's front end without colour).

@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 import zipfile
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -37,6 +37,9 @@ from iloco.types import Event, RgbdFrame, Trajectory
 
 #: What ``--mode`` takes: the fused SLAM, or one front end alone.
 FRONT_ENDS = MODES
+#: An output made at the end with the estimator still open: (estimator, evaluation or None,
+#: run folder) -> what it adds to ``run.json``.
+Finisher = Callable[[Estimator, "Evaluation | None", Path], "dict | None"]
 
 
 def configured(config: SlamConfig | None, mode: str, metadata: dict | None) -> SlamConfig:
@@ -163,11 +166,13 @@ class SlamLoop:
         metadata: dict,
         reference: Trajectory | None = None,
         extra: dict | None = None,
-        on_finished: Callable[[Estimator], dict | None] | None = None,
+        finishers: Sequence[Finisher] = (),
     ) -> RunResult:
         """Write every output file of ``iloco run`` into ``out_dir`` and end the sinks.
 
-        ``extra`` goes into ``run.json`` (a live session's drops and rates).
+        ``extra`` goes into ``run.json`` (a live session's drops and rates); ``finishers``:
+        what needs the estimator still open (a saved map, the mesh), each called with it, the
+        evaluation (or None) and ``out_dir``, its dict going into ``run.json``.
         """
         wall = time.perf_counter() - self.started
         out = Path(out_dir)
@@ -221,8 +226,8 @@ class SlamLoop:
                 plot_evaluation(
                     evaluation, files.eval_plot, up=up_axis(metadata), labels=("reference", mode)
                 )
-        if on_finished is not None:  # what needs the estimator still open (a saved map)
-            summary.update(on_finished(estimator) or {})
+        for finisher in finishers:
+            summary.update(finisher(estimator, evaluation, out) or {})
         write_json(files.summary, summary)
         online = estimator.online_trajectory()
         self.sinks.finish(Finished(online, trajectory, reference, summary))
@@ -242,12 +247,14 @@ def run_source(
     prefetch: bool = True,
     save_map: str | Path | None = None,
     load_map=None,
+    mesh: bool = False,
 ) -> RunResult:
     """Run ``mode``'s front end over every event of ``source``; write the outputs.
 
     ``save_map``: write the session's map there (:mod:`iloco.maps`; the fused mode only);
     ``load_map``: a :class:`~iloco.maps.SavedMap` to find the session in and report its
-    poses in (and, with ``save_map``, to extend).
+    poses in (and, with ``save_map``, to extend); ``mesh``: fuse the keyframes' depth into a
+    mesh at the end (``mesh.ply``, :mod:`iloco.mapping`; the fused mode only).
 
     ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
     ``config``: the fused mode's :class:`iloco.config.SlamConfig`; ``sinks`` watch every step
@@ -273,11 +280,19 @@ def run_source(
             progress(event.t)
     if reference is None:
         reference = source.reference()
-    keep = None if save_map is None else partial(_save_map, Path(save_map), source)
-    return loop.finish(out_dir, source.name, source.metadata, reference, on_finished=keep)
+    finishers: list[Finisher] = []
+    if save_map is not None:
+        finishers.append(partial(_save_map, Path(save_map), source))
+    if mesh:
+        from iloco.mapping.outputs import dense_outputs
+
+        finishers.append(partial(dense_outputs, config.dense, source.metadata))
+    return loop.finish(out_dir, source.name, source.metadata, reference, finishers=finishers)
 
 
-def _save_map(path: Path, source: Source, estimator: Estimator) -> dict:
+def _save_map(
+    path: Path, source: Source, estimator: Estimator, evaluation: Evaluation | None, out: Path
+) -> dict:
     """``run.json``'s ``map``: the session's keyframes written as a saved map."""
     from iloco.maps import session_map, write_map
 

@@ -15,6 +15,7 @@ TRAJECTORY = "trajectory.tum"
 ONLINE = "trajectory_online.tum"
 KITTI = "trajectory.kitti"
 REFERENCE = "reference.tum"
+MESH = "mesh.ply"
 METRICS = "metrics.json"
 EVAL_PLOT = "eval.png"
 SUMMARY = "run.json"
@@ -37,6 +38,7 @@ DESCRIPTIONS: dict[str, str] = {
     CONFIG: "every setting of the run and its source's options (--config it to run again)",
     KITTI: "final trajectory, KITTI format",
     EVAL_PLOT: "the run's own accuracy figure",
+    MESH: "the dense map: the keyframes' depth fused (iloco run --mesh), PLY",
 }
 
 

@@ -79,6 +79,21 @@ class Scene:
         if self.lights.ndim != 2 or self.lights.shape[1] != 4:
             raise ValueError("lights must be (L, 4): x, y, z, intensity")
 
+    def surface_distance(self, points: ArrayLike, chunk: int = 65536) -> NDArray[np.float64]:
+        """Distance (m) from points (N, 3) to the nearest box face, on either side of it (what
+        a reconstructed surface is checked against; :meth:`clearance` is 0 inside solids)."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        out = np.full(len(p), np.inf)
+        if not self.n_boxes:
+            return out
+        lo, hi = self.lo[None], self.hi[None]
+        for start in range(0, len(p), chunk):
+            q = p[start : start + chunk, None, :]
+            outside = np.linalg.norm(np.maximum(np.maximum(lo - q, q - hi), 0.0), axis=2)
+            within = np.minimum(q - lo, hi - q).min(axis=2)
+            out[start : start + chunk] = np.where(within > 0, within, outside).min(axis=1)
+        return out
+
     @property
     def n_boxes(self) -> int:
         return int(self.lo.shape[0])

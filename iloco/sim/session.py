@@ -8,7 +8,7 @@ H.264, LiDAR depth, IMU and the ground truth. Everything is deterministic in the
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -333,3 +333,17 @@ def write_session(
                 imu.accel_bias[j],
             )
     return plan.metadata
+
+
+def options_from_metadata(metadata: dict) -> SimOptions | None:
+    """The options a simulated session was rendered with, from its metadata (None when the
+    metadata is not a simulator's): what a check against the true scene rebuilds it from."""
+    given = metadata.get("simulator") if metadata.get("source") == "simulator" else None
+    if not isinstance(given, dict):
+        return None
+
+    def tuples(value):
+        return tuple(tuples(v) for v in value) if isinstance(value, list | tuple) else value
+
+    known = {f.name for f in fields(SimOptions)}
+    return SimOptions(**{k: tuples(v) for k, v in given.items() if k in known})

@@ -1,0 +1,100 @@
+"""The dense map at the end of a run: ``mesh.ply`` in the run folder and ``run.json``'s
+``dense`` (what it cost, its size, its agreement with the depth, and on the simulator its
+accuracy against the true surfaces)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from iloco.config import DenseMapConfig
+from iloco.eval import Evaluation
+from iloco.eval.mesh import accuracy, completeness, depth_agreement
+from iloco.keyframes import KeyframeStore
+from iloco.mapping.export import write_mesh
+from iloco.mapping.keyframe_map import fuse_keyframes
+from iloco.mapping.tsdf import DenseMap, Mesh
+from iloco.run_files import MESH
+
+FloatArray = NDArray[np.float64]
+#: Keyframes the depth agreement is measured over (spread over the session).
+AGREEMENT_VIEWS = 40
+
+
+def dense_outputs(
+    config: DenseMapConfig, metadata: dict, estimator, evaluation: Evaluation | None, out: Path
+) -> dict:
+    """Fuse the session's keyframes at their final poses, write ``mesh.ply``, and say how
+    good it is (``run.json``'s ``dense``)."""
+    store: KeyframeStore | None = getattr(estimator, "keyframes", None)
+    if store is None or not len(store):
+        return {"dense": {"mesh": None, "why": "only the fused mode keeps keyframes"}}
+    T_map = getattr(estimator, "T_map_from_session", None)
+    dense, cost = fuse_keyframes(store, config, T_out_from_world=T_map)
+    if not len(dense):
+        return {"dense": {"mesh": None, "why": "no keyframe kept depth"}}
+    start = time.perf_counter()
+    mesh = dense.mesh()
+    extract_s = time.perf_counter() - start
+    path = write_mesh(Path(out) / MESH, mesh)
+    report = {
+        "mesh": str(path),
+        "voxel_m": config.voxel_m,
+        **describe(mesh, dense),
+        "extract_s": extract_s,
+        **cost.as_dict(),
+        "depth_agreement": depth_agreement(mesh, _views(store, dense)),
+    }
+    if evaluation is not None:
+        times = {key: store[key].t for key in dense.poses}
+        report["truth"] = against_truth(mesh, dense, times, metadata, evaluation)
+    return {"dense": report}
+
+
+def describe(mesh: Mesh, dense: DenseMap) -> dict:
+    """Size and extent of a mesh and the memory its volume holds."""
+    lo, hi = mesh.extent()
+    volume = float(np.prod(np.maximum(hi - lo, 0)))
+    memory = dense.volume.memory_bytes()
+    return {
+        "vertices": len(mesh.vertices),
+        "triangles": len(mesh),
+        "area_m2": mesh.area(),
+        "extent_m": (hi - lo).round(3).tolist(),
+        "blocks": dense.volume.blocks,
+        "memory_bytes": memory,
+        "memory_bytes_per_m3": memory / volume if volume > 0 else None,
+    }
+
+
+def _views(store: KeyframeStore, dense: DenseMap):
+    keys = sorted(dense.poses)
+    pick = np.unique(np.linspace(0, len(keys) - 1, min(AGREEMENT_VIEWS, len(keys))).astype(int))
+    for i in pick:
+        key = keys[i]
+        yield store.frame(key), dense.poses[key]
+
+
+def against_truth(
+    mesh: Mesh, dense: DenseMap, times: dict[int, float], metadata: dict, evaluation: Evaluation
+) -> dict:
+    """On the simulator: the mesh (moved by the run's own alignment to the reference) against
+    the true surfaces, and the share of the surface its keyframes saw (from their true poses,
+    ``times``: each fused frame's time on the reference's clock) that it covers."""
+    from iloco.mapping.truth import SimTruth
+
+    truth = SimTruth.of(metadata)
+    if truth is None:
+        return {"why": "the true surfaces are known on the simulator only"}
+    aligned = mesh.transformed(evaluation.alignment.matrix)
+    ref = evaluation.reference
+    at = np.searchsorted(ref.timestamps, [times[key] for key in dense.poses])
+    at = np.clip(at, 0, len(ref) - 1)
+    seen = truth.visible_surface(ref.poses[at], max_depth_m=dense.config.max_depth_m)
+    return {
+        "accuracy": accuracy(aligned, truth.surface_distance),
+        "completeness": completeness(seen, aligned, within_m=0.03),
+    }
