@@ -12,6 +12,7 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import NDArray
 
+from iloco.geometry import backproject, transform_points
 from iloco.mapping.tsdf import Mesh
 from iloco.optional import require
 from iloco.types import Intrinsics, RgbdFrame
@@ -80,12 +81,7 @@ def back_project(
     d = np.asarray(depth, dtype=float)[::stride, ::stride]
     v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
     ok = np.isfinite(d) & (d > 0)
-    z = d[ok]
-    x = (u[ok] - K.cx) / K.fx * z
-    y = (v[ok] - K.cy) / K.fy * z
-    cam = np.stack([x, y, z], axis=1)
-    T = np.asarray(T_world_from_cam, dtype=float)
-    return cam @ T[:3, :3].T + T[:3, 3]
+    return transform_points(T_world_from_cam, backproject(u[ok], v[ok], d[ok], K))
 
 
 def depth_agreement(

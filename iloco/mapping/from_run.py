@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.config import DenseMapConfig, load_config
+from iloco.geometry import rotation_angle
 from iloco.mapping.export import View
 from iloco.mapping.tsdf import DenseMap, Mesh
 from iloco.run_files import RunFiles
@@ -62,8 +63,7 @@ def _nearest(trajectory: Trajectory, t: float, max_diff: float) -> int | None:
 
 def _moved(T_a: FloatArray, T_b: FloatArray) -> tuple[float, float]:
     """Distance (m) and angle (deg) between two poses."""
-    R = T_a[:3, :3].T @ T_b[:3, :3]
-    angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    angle = np.degrees(rotation_angle(T_a[:3, :3].T @ T_b[:3, :3]))
     return float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3])), float(angle)
 
 

@@ -51,6 +51,12 @@ def dense_outputs(
     if evaluation is not None:
         times = {key: store[key].t for key in dense.poses}
         report["truth"] = against_truth(mesh, dense, times, metadata, evaluation)
+        if store.moves and "accuracy" in report["truth"]:
+            # What following the loops bought: the same keyframes at their poses as made.
+            unfollowed, _ = fuse_keyframes(store, config, online=True, T_out_from_world=T_map)
+            report["truth_without_following"] = against_truth(
+                unfollowed.mesh(), unfollowed, times, metadata, evaluation
+            )
     return {"dense": report}
 
 

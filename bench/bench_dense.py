@@ -1,0 +1,171 @@
+"""The dense map (TSDF of the keyframes' depth) against the truth, with loops, and on real data.
+
+Each simulator row is one ``iloco run --mesh`` (a subprocess, as a user runs it), app stamps,
+the default voxel (2 cm), scored from its ``run.json`` ``dense``:
+
+- **room**: the 60 s room loop; **loops**: the 120 s two-lap room loop with loops on, whose
+  mesh is built from the poses after the last correction; beside it the same keyframes fused
+  at their poses as made (``truth_without_following``: what not following the loops gives).
+- accuracy: median distance of the mesh's vertices from the true surfaces (the mesh moved by
+  the run's own SE(3) alignment to the truth); completeness: the share of the true surface
+  the keyframes saw (noise-free, within 4 m) that lies within 3 cm of the mesh; agreement:
+  median |depth rendered from the mesh - depth measured| over 40 keyframes.
+- cost: time per integrated keyframe, extraction, memory of the voxel blocks per cubic metre
+  of the mesh's bounding box.
+
+**stray**: the real 16 s Stray walk (depth only): ``iloco run`` (fused, depth ICP front end),
+then ``iloco mesh`` twice over the same frames, posed by our trajectory and by ARKit's
+(``--trajectory reference.tum``); ours moved by the run's SE(3) alignment to ARKit's on all
+poses; the median distance of points sampled on ours to the ARKit mesh's surface.
+
+    python bench/bench_dense.py                       # room seeds 0-2, loops seeds 0-2, stray
+    python bench/bench_dense.py --cases room --seeds 0
+
+Writes ``bench/results/dense.json``; run folders go to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from iloco import __version__
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+#: case -> duration (s)
+SIM_CASES = {"room": 60.0, "loops": 120.0}
+
+
+def _iloco(*args: str) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "iloco", *args], check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def run_sim(case: str, seed: int, out: Path) -> dict:
+    folder = out / f"{case}-seed{seed}"
+    wall = _iloco(
+        "run", "sim:room-loop", "--out", str(folder), "--mesh",
+        "-o", f"duration={SIM_CASES[case]}", "-o", f"seed={seed}", "-o", "timing=app",
+    )  # fmt: skip
+    run = json.loads((folder / "run.json").read_text())
+    metrics = json.loads((folder / "metrics.json").read_text())
+    dense = run["dense"]
+    row = {
+        "case": case, "seed": seed, "wall_s": wall,
+        "ate_cm": 100 * metrics["ate"]["rmse"],
+        "loops": run["fused"]["loops"]["accepted"],
+        "dense": {k: v for k, v in dense.items() if k != "mesh"},
+    }  # fmt: skip
+    return row
+
+
+def _read_mesh(path: Path):
+    import open3d as o3d
+
+    from iloco.mapping.tsdf import Mesh
+
+    m = o3d.io.read_triangle_mesh(str(path))
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64))
+
+
+def run_stray(out: Path) -> dict:
+    from iloco.eval.mesh import mesh_difference
+
+    source = SHARED / "iphone-stray-16s"
+    if not source.exists():
+        return {"case": "stray", "skipped": f"{source} not found"}
+    folder = out / "stray"
+    wall = _iloco("run", str(source), "--out", str(folder), "--mesh")
+    ours, arkit = folder / "mesh-ours.ply", folder / "mesh-arkit.ply"
+    _iloco("mesh", str(folder), "--out", str(ours))
+    _iloco("mesh", str(folder), "--out", str(arkit), "--trajectory", str(folder / "reference.tum"))
+    metrics = json.loads((folder / "metrics.json").read_text())
+    a = metrics["alignment"]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.array(a["rotation"]), np.array(a["translation"])
+    diff = mesh_difference(_read_mesh(ours).transformed(T), _read_mesh(arkit))
+    dense = json.loads((folder / "run.json").read_text())["dense"]
+    return {
+        "case": "stray", "seed": None, "wall_s": wall,
+        "ate_cm": 100 * metrics["ate"]["rmse"],
+        "ours_vs_arkit": diff,
+        "dense": {k: v for k, v in dense.items() if k != "mesh"},
+    }  # fmt: skip
+
+
+def _cm(value) -> str:
+    return "-" if value is None else f"{100 * value:.2f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", default="room,loops,stray")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--jobs", type=int, default=1, help="runs at once (accuracy only)")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "dense-runs")
+    args = parser.parse_args()
+    cases = args.cases.split(",")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    jobs = [(c, s) for c in cases if c in SIM_CASES for s in seeds]
+    started = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(lambda cs: run_sim(cs[0], cs[1], args.out), jobs))
+    if "stray" in cases:
+        rows.append(run_stray(args.out))
+    table = Table(title="dense map (2 cm voxels unless said)")
+    for col in (
+        "case", "seed", "ATE cm", "loops", "accuracy cm", "complete %", "not following: acc cm / %",
+        "agreement cm", "ms/kf", "extract s", "MB/m3", "ours vs ARKit cm",
+    ):  # fmt: skip
+        table.add_column(col)
+    for r in rows:
+        if "skipped" in r:
+            table.add_row(r["case"], "-", f"skipped: {r['skipped']}")
+            continue
+        d = r["dense"]
+        truth = d.get("truth", {})
+        acc = truth.get("accuracy", {}).get("median_m")
+        comp = truth.get("completeness", {}).get("fraction")
+        un = d.get("truth_without_following")
+        unf = "-"
+        if un and "accuracy" in un:
+            unf = f"{_cm(un['accuracy']['median_m'])} / {100 * un['completeness']['fraction']:.1f}"
+        per_m3 = d.get("memory_bytes_per_m3")
+        table.add_row(
+            r["case"], str(r.get("seed")), f"{r['ate_cm']:.2f}", str(r.get("loops", "-")),
+            _cm(acc), "-" if comp is None else f"{100 * comp:.1f}", unf,
+            _cm(d["depth_agreement"]["median_m"]), f"{d['integrate_ms_median']:.1f}",
+            f"{d['extract_s']:.2f}", "-" if per_m3 is None else f"{per_m3 / 1e6:.2f}",
+            _cm(r.get("ours_vs_arkit", {}).get("median_m")),
+        )  # fmt: skip
+    Console().print(table)
+    result = {
+        "bench": "dense",
+        "iloco": __version__,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        "load_average": os.getloadavg(),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "wall_s": time.perf_counter() - started,
+        "rows": rows,
+    }
+    path = ROOT / "bench" / "results" / "dense.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""The dense map end to end on a short simulated session: ``iloco run --mesh`` against the
+true surfaces, ``iloco mesh`` from the run folder with the reference's poses against ours, and
+the follower that fuses the map again when a loop moves the keyframes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from iloco.cli import app
+from iloco.config import DenseMapConfig
+from iloco.eval.mesh import mesh_difference
+from iloco.keyframes import GraphMoved, KeyframeImages, KeyframeStore
+from iloco.mapping.keyframe_map import DenseFollower, fuse_keyframes
+from iloco.mapping.tsdf import Mesh
+from iloco.types import Intrinsics, RgbdFrame
+
+runner = CliRunner()
+#: The saved-map tests' session (rendered once for both): fuses after its 4 s warm-up.
+SESSION = dict(duration=9.0, timing="app", fps=15.0, colour_size=(480, 270), depth_size=(240, 135))
+
+
+def _read_mesh(path) -> Mesh:
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(path))
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64))
+
+
+@pytest.fixture(scope="module")
+def meshed(simulated, tmp_path_factory):
+    session = simulated("room-loop", **SESSION)
+    out = tmp_path_factory.mktemp("meshed")
+    result = runner.invoke(app, ["run", str(session), "--out", str(out / "run"), "--mesh"])
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def test_run_mesh_is_within_1_5_cm_of_the_true_surfaces_and_covers_90_percent(meshed) -> None:
+    out, output = meshed
+    assert "mesh:" in output and "from the true surfaces" in output
+    dense = json.loads((out / "run" / "run.json").read_text())["dense"]
+    assert _read_mesh(out / "run" / "mesh.ply").triangles.shape[0] == dense["triangles"] > 10_000
+    truth = dense["truth"]
+    # The must-show bounds of the 60 s room loop hold on this short piece of it too.
+    assert truth["accuracy"]["median_m"] <= 0.015
+    assert truth["completeness"]["fraction"] >= 0.90
+    # Rendered from the mesh, the depth agrees with the measured (noise 1-2 cm at 2-3 m).
+    assert dense["depth_agreement"]["median_m"] < 0.02
+    assert dense["voxel_m"] == 0.02 and dense["fused"] >= 3
+
+
+def test_iloco_mesh_with_the_reference_poses_agrees_with_ours(meshed) -> None:
+    """The same frames posed by the reference (``--trajectory``) and by our trajectory: after
+    our run's own alignment the two meshes differ by well under the 2 cm the real-data
+    must-show allows."""
+    out, _ = meshed
+    run = out / "run"
+    ours, theirs = out / "ours.glb", out / "reference.ply"
+    result = runner.invoke(app, ["mesh", str(run), "--out", str(ours), "--decimate", "40000"])
+    assert result.exit_code == 0, result.output
+    assert "frames fused at 2 cm voxels" in result.output
+    args = ["mesh", str(run), "--out", str(theirs), "--trajectory", str(run / "reference.tum")]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    alignment = json.loads((run / "metrics.json").read_text())["alignment"]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.array(alignment["rotation"]), np.array(alignment["translation"])
+    ours_mesh = _read_mesh(ours)
+    assert 30_000 < len(ours_mesh) <= 40_000  # decimated
+    diff = mesh_difference(ours_mesh.transformed(T), _read_mesh(theirs), samples=20_000)
+    assert diff["median_m"] < 0.01
+
+
+def test_iloco_mesh_refuses_a_folder_that_is_not_a_run(tmp_path) -> None:
+    result = runner.invoke(app, ["mesh", str(tmp_path), "--out", str(tmp_path / "m.ply")])
+    assert result.exit_code != 0 and "not a run folder" in result.output
+    result = runner.invoke(app, ["mesh", str(tmp_path), "--out", str(tmp_path / "m.stl")])
+    assert result.exit_code != 0 and ".ply" in result.output
+
+
+K = Intrinsics(fx=120.0, fy=120.0, cx=79.5, cy=59.5, width=160, height=120)
+
+
+def _wall(t: float) -> RgbdFrame:
+    depth = np.full((K.height, K.width), 1.5, np.float32)
+    return RgbdFrame(t, K, None, depth, np.full(depth.shape, 2, np.uint8))
+
+
+def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path) -> None:
+    """A real keyframe store (pictures on disk) whose graph a "loop" moves 20 cm: the map
+    follows; a move under half a voxel does not cost a refusion."""
+    shift = {"z": 0.0}
+
+    def pose_of(index: int):
+        T = np.eye(4)
+        T[2, 3] = shift["z"]
+        return T
+
+    store = KeyframeStore(pose_of, KeyframeImages(tmp_path / "pictures"))
+    follower = DenseFollower(store, DenseMapConfig(voxel_m=0.03, colour=False, update_period_s=60))
+    try:
+        for i in range(3):
+            store.add(i, float(i), float(i), np.eye(4), frame=_wall(float(i)))
+        assert follower.step() and follower.cost.fused == 3
+        before = follower.dense.mesh()
+        shift["z"] = 0.005  # under half a voxel: no refusion
+        store.graph_moved(GraphMoved(2, 1, 0.005))
+        follower.step()
+        assert follower.cost.refusions == 0
+        shift["z"] = -0.2
+        store.graph_moved(GraphMoved(2, 1, 0.2))
+        after = follower.final()
+        assert follower.cost.refusions == 1
+        assert np.median(before.vertices[:, 2]) == pytest.approx(1.5, abs=0.01)
+        assert np.median(after.vertices[:, 2]) == pytest.approx(1.3, abs=0.01)
+        # Not following the loop: the keyframes at their poses as made (the doubled walls).
+        online, _ = fuse_keyframes(store, DenseMapConfig(voxel_m=0.03, colour=False), online=True)
+        assert np.median(online.mesh().vertices[:, 2]) == pytest.approx(1.5, abs=0.01)
+    finally:
+        follower.close()
+        store.close()
