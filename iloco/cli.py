@@ -219,6 +219,10 @@ def _load_slam_config(path: Path | None):
 
 
 _NO_LOCAL_BA_HELP = "Turn the VO's local map (its bundle adjustment) off, for comparison."
+_MESH_HELP = (
+    "The dense map: the keyframes' depth fused (TSDF) into mesh.ply in each session's folder, "
+    "and live in the viewer (iloco[dense])."
+)
 _NO_LOOPS_HELP = "Turn loop closing off, for comparison."
 
 
@@ -398,9 +402,12 @@ def _check_output_host(host: str) -> None:
         _fail(f"--output-host {host}: cannot listen there ({err})")
 
 
-def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "127.0.0.1"):
+def _sink_factory(
+    viewer: str | None, publish: list[str], output_host: str = "127.0.0.1", mesh: bool = False
+):
     """What ``--viewer`` / ``--publish`` ask for, as a function giving fresh sinks (None when
-    neither is given) that prints where each server can be reached."""
+    neither is given) that prints where each server can be reached; ``mesh``: the viewer
+    shows the dense map as it grows."""
     if not viewer and not publish:
         return None
     from iloco.optional import MissingPart, require
@@ -410,6 +417,8 @@ def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "12
     try:  # before any session starts (serve makes its sinks per phone session, on a thread)
         if viewer:
             require("viewer", "--viewer")
+            if mesh:
+                require("dense", "--mesh")
         if "foxglove" in names:
             require("publish", "--publish foxglove")
     except MissingPart as err:
@@ -419,7 +428,7 @@ def _sink_factory(viewer: str | None, publish: list[str], output_host: str = "12
 
     def make() -> list:
         try:
-            sinks = make_sinks(viewer, list(publish), host=output_host)
+            sinks = make_sinks(viewer, list(publish), host=output_host, rerun_mesh=mesh or None)
         except (ImportError, ValueError, OSError) as err:
             _fail(str(err))
         for line in addresses(sinks):
@@ -500,7 +509,7 @@ def run_command(
     mode = mode or slam_config.mode
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
-    make_sinks = _sink_factory(viewer, publish, output_host)
+    make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     options = _loader_options(option)
     if slam_config.source.spec == source:  # the same source again: its options, then ours
         options = {**slam_config.source.options, **options}
@@ -859,6 +868,7 @@ def serve_command(
     load_map: Path | None = typer.Option(
         None, "--load-map", help="Find each session in this saved map; poses in its frame."
     ),
+    mesh: bool = typer.Option(False, "--mesh", help=_MESH_HELP),
 ) -> None:
     """Receive the iLoco app's streams, run the SLAM on them live, and record each session.
 
@@ -894,7 +904,7 @@ def serve_command(
     if mode != "record" and mode not in FRONT_ENDS:
         _fail(f"--mode must be record or one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     slam_config = _switches(_load_slam_config(config), no_local_ba, no_loops)
-    make_sinks = _sink_factory(viewer, publish, output_host)
+    make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     server_config = ServerConfig(
         host=host,
         video_port=video_port,
@@ -931,7 +941,7 @@ def serve_command(
     try:
         runner = LiveRunner(
             server_config, mode, slam_config, make_sinks=sinks_for,
-            saved_map=_read_map_or_none(load_map),
+            saved_map=_read_map_or_none(load_map), mesh=mesh,
         )  # fmt: skip
         runner.start()
     except OSError as err:
@@ -1008,6 +1018,7 @@ def demo_command(
     output_host: str = typer.Option("127.0.0.1", "--output-host", help=_OUTPUT_HOST_HELP),
     no_local_ba: bool = typer.Option(False, "--no-local-ba", help=_NO_LOCAL_BA_HELP),
     no_loops: bool = typer.Option(False, "--no-loops", help=_NO_LOOPS_HELP),
+    mesh: bool = typer.Option(False, "--mesh", help=_MESH_HELP),
 ) -> None:
     """The built-in default job: the whole live phone path, with no phone and no download.
 
@@ -1031,7 +1042,7 @@ def demo_command(
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     if duration <= 0 or speed <= 0:
         _fail("--duration and --speed must be > 0")
-    make_sinks = _sink_factory(viewer, publish, output_host)
+    make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     console.print(
         "[bold]iloco demo[/]: simulated phone -> loopback TCP -> stream server (recording) -> "
         f"live {mode} SLAM -> accuracy against the ground truth"
@@ -1047,6 +1058,7 @@ def demo_command(
             speed=speed,
             sinks=make_sinks,
             slam_config=_switches(None, no_local_ba, no_loops),
+            mesh=mesh,
         )
     except (ValueError, RuntimeError, OSError) as err:
         _fail(str(err))

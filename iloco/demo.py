@@ -110,13 +110,15 @@ def run_demo(
     sim_options: dict | None = None,
     resolution: tuple[int, int] = DEMO_RESOLUTION,
     slam_config: SlamConfig | None = None,
+    mesh: bool = False,
 ) -> DemoResult:
     """Simulate (or take from the cache), stream live into the SLAM, score; see the module.
 
     ``console``: a rich console for the live status (plain lines through ``say`` when it is
     not a terminal); ``speed``: the emulator's pace (1: the app's); ``sinks()``: viewers or
     publishers to add; ``sim_options``, ``resolution``: other simulator settings
-    (:class:`iloco.sim.session.SimOptions` fields) and streamed picture size.
+    (:class:`iloco.sim.session.SimOptions` fields) and streamed picture size; ``mesh``: the
+    dense map, ``mesh.ply`` in the session's folder (and live in a viewer among ``sinks``).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -147,7 +149,7 @@ def run_demo(
         return [status, *(sinks() if sinks is not None else [])]
 
     runner = LiveRunner(
-        config, mode, slam_config, make_sinks=make_sinks, reference=truth.reference()
+        config, mode, slam_config, make_sinks=make_sinks, reference=truth.reference(), mesh=mesh
     )
     sent = ReplayStats()
     errors: list[BaseException] = []

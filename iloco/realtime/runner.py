@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -82,8 +83,11 @@ class LiveRunner:
         reference: Trajectory | None = None,
         out: Path | None = None,
         saved_map=None,
+        mesh: bool = False,
     ) -> None:
         server.live = True
+        #: Write each session's dense map (``mesh.ply``, ``run.json``'s ``dense``) at its end.
+        self.mesh = mesh
         #: A saved map (:class:`iloco.maps.SavedMap`) every session is found in.
         self.saved_map = saved_map
         self.config = server
@@ -200,13 +204,23 @@ class LiveRunner:
             return result
         try:
             result.run = loop.finish(
-                folder, live.name, live.metadata, self.reference, {"live": counters}
-            )
+                folder, live.name, live.metadata, self.reference, {"live": counters},
+                finishers=self._finishers(live),
+            )  # fmt: skip
         except ValueError as err:  # e.g. a phone that sent no usable picture
             result.error = str(err)
             log.warning("%s: no outputs written: %s", live.name, err)
             self._release(loop, counters)
         return result
+
+    def _finishers(self, live: LiveSession) -> list:
+        if not self.mesh:
+            return []
+        from iloco.config import SlamConfig
+        from iloco.mapping.outputs import dense_outputs
+
+        dense = (self.slam_config or SlamConfig()).dense
+        return [partial(dense_outputs, dense, live.metadata)]
 
     def _release(self, loop: SlamLoop, counters: dict) -> None:
         """End the sinks of a session that wrote no outputs (their ports, files, viewers)."""

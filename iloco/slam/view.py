@@ -63,6 +63,11 @@ class SlamReadModel:
     def world_frame(self) -> str:
         return self._slam.world_frame
 
+    @property
+    def keyframe_store(self) -> KeyframeStore:
+        """The session's keyframes (what the live dense map fuses, on its own thread)."""
+        return self._slam.keyframes
+
     def map_points(self, max_points: int = 50_000) -> FloatArray | None:
         front, T = self._front_view(), self.T_world_from_front
         pts = None if front is None or T is None else front.map_points(max_points)

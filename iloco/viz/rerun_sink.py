@@ -13,6 +13,8 @@ Entities, all on the timeline ``capture_time`` (the event's capture time, second
 ``world/trajectory/optimised``         the pose graph's keyframes, every ``optimised_period_s``
 ``world/trajectory/final``             the final trajectory, at the end
 ``world/map``                          the front end's map points, at keyframes
+``world/mesh``                         the dense map (``mesh``): static, the latest one, updated
+                                       by its worker about every second and at the end
 ``imu/gyro``, ``imu/accel``            IMU plots (x, y, z), sent in columns every ``imu_batch_s``
 ``status/tracking``, ``events``        tracking state changes; loop closures and the end
 ``status/inliers``, ``status/latency_ms``  per frame
@@ -192,6 +194,8 @@ class RerunSink:
         background: bool = True,
         application_id: str = "iloco",
         recording_id: str | None = None,
+        mesh: bool = False,
+        mesh_config=None,
     ) -> None:
         rr = _require_rerun()
         self._rr = rr
@@ -236,6 +240,11 @@ class RerunSink:
         self.errors = 0
         #: JPEG encoding and depth conversion run here, off the hot loop (None: inline).
         self.worker = LatestWorker("iloco-rerun") if background else None
+        #: The live dense map (``mesh``): a :class:`iloco.mapping.keyframe_map.DenseFollower`
+        #: on the session's keyframe store, started at the first fused estimate.
+        self.mesh, self.mesh_config = mesh, mesh_config
+        self._follower = None
+        self.counts["mesh"] = 0
         self._log_static()
 
     # --- set-up ----------------------------------------------------------------------------
@@ -428,11 +437,46 @@ class RerunSink:
             rec.log("events", rr.TextLog(f"loop: {update.info['loop']}", level="INFO"))
         if new_loop or self._optimised.ready(est.t):
             self._log_optimised(view)
+        if self.mesh and self._follower is None:
+            self._start_mesh(view)
         if est.keyframe and self._map.ready(est.t):
             pts = map_points(view, self.max_map_points)
             if pts is not None and len(pts):
                 rec.log("world/map", rr.Points3D(pts, colors=[(200, 200, 200)], radii=[0.01]))
                 self.counts["map"] += 1
+
+    def _start_mesh(self, view) -> None:
+        store = getattr(view, "keyframe_store", None)
+        if store is None:  # a front end alone keeps no keyframes
+            self.mesh = False
+            return
+        from iloco.mapping.keyframe_map import DenseFollower
+
+        self._follower = DenseFollower(store, self.mesh_config, on_update=self._log_mesh)
+
+    def _log_mesh(self, mesh, cost=None) -> None:
+        """The dense map as it is now (from the follower's thread; rerun's stream takes logs
+        from any thread). Static: only the latest mesh is kept, so the viewer's memory does
+        not grow with each update of a map of a few hundred thousand triangles."""
+        if not len(mesh):
+            return
+        try:
+            self.rec.log(
+                "world/mesh",
+                self._rr.Mesh3D(
+                    vertex_positions=mesh.vertices.astype(np.float32),
+                    triangle_indices=mesh.triangles.astype(np.uint32),
+                    vertex_colors=mesh.colours,
+                    vertex_normals=None
+                    if mesh.normals is None
+                    else mesh.normals.astype(np.float32),
+                ),
+                static=True,
+            )
+            self.counts["mesh"] += 1
+        except Exception as err:  # a viewer gone must not stop the map
+            self.errors += 1
+            log.warning("rerun viewer (mesh): %s", err)
 
     def _log_optimised(self, view: SlamView) -> None:
         traj = optimised_keyframes(view)
@@ -448,6 +492,9 @@ class RerunSink:
         try:
             if self.worker is not None:
                 self.worker.close()
+            if self._follower is not None:  # the map at the final poses, then stop it
+                self._follower.close()
+                self._log_mesh(self._follower.final())
             rec.set_time(TIMELINE, duration=self._t)
             self._flush_imu()
             self._flush_segment()
@@ -474,4 +521,6 @@ class RerunSink:
         """Stop without a run's end (a run that never started)."""
         if self.worker is not None:
             self.worker.close()
+        if self._follower is not None:
+            self._follower.close()
         self.rec.disconnect()

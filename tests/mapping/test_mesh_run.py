@@ -4,6 +4,7 @@ the follower that fuses the map again when a loop moves the keyframes."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import numpy as np
@@ -34,7 +35,10 @@ def _read_mesh(path) -> Mesh:
 def meshed(simulated, tmp_path_factory):
     session = simulated("room-loop", **SESSION)
     out = tmp_path_factory.mktemp("meshed")
-    result = runner.invoke(app, ["run", str(session), "--out", str(out / "run"), "--mesh"])
+    # With the viewer saving its recording: the live mesh is in it.
+    viewer = [] if importlib.util.find_spec("rerun") is None else ["--viewer", f"rrd:{out}/run.rrd"]
+    args = ["run", str(session), "--out", str(out / "run"), "--mesh", *viewer]
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     return out, result.output
 
@@ -51,6 +55,28 @@ def test_run_mesh_is_within_1_5_cm_of_the_true_surfaces_and_covers_90_percent(me
     # Rendered from the mesh, the depth agrees with the measured (noise 1-2 cm at 2-3 m).
     assert dense["depth_agreement"]["median_m"] < 0.02
     assert dense["voxel_m"] == 0.02 and dense["fused"] >= 3
+
+
+def test_the_live_mesh_is_in_the_saved_viewer_recording(meshed) -> None:
+    """The viewer's ``world/mesh``, read back from the ``.rrd``: the map at the end (the
+    follower's, fused along the way and again where the poses moved) is the run's mesh."""
+    pytest.importorskip("rerun", reason="rerun-sdk is the 'viewer' extra")
+    from rerun.chunk import RrdReader
+
+    out, _ = meshed
+    logged = []
+    for chunk in RrdReader(out / "run.rrd").stream():
+        if chunk.entity_path == "/world/mesh":
+            batch = chunk.to_record_batch()
+            logged += [v for v in batch.column("Mesh3D:vertex_positions").to_pylist() if v]
+    assert logged, "no mesh in the recording"
+    final = np.array(logged[-1])
+    ours = _read_mesh(out / "run" / "mesh.ply")
+    assert abs(len(final) - len(ours.vertices)) <= 0.1 * len(ours.vertices)
+    lo, hi = ours.extent()
+    assert np.allclose(final.min(axis=0), lo, atol=0.1) and np.allclose(
+        final.max(axis=0), hi, atol=0.1
+    )
 
 
 def test_iloco_mesh_with_the_reference_poses_agrees_with_ours(meshed) -> None:
