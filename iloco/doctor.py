@@ -71,6 +71,13 @@ def _inside(requirement: Requirement, version: str) -> bool:
         return False
 
 
+def _applies_here(requirement: Requirement) -> bool:
+    """Whether the requirement's marker holds on this platform, with or without an extra."""
+    if requirement.marker is None:
+        return True
+    return any(requirement.marker.evaluate({"extra": e}) for e in ["", *EXTRAS, "test"])
+
+
 def _extra_of(requirement: Requirement) -> str | None:
     """The extra a requirement belongs to (None: a required dependency)."""
     if requirement.marker is None:
@@ -91,6 +98,8 @@ def dependency_checks(
     reqs = _requirements() if requirements is None else requirements
     rows = []
     for req in reqs:
+        if not _applies_here(req):  # another platform's (open3d where open3d-cpu is built)
+            continue
         extra = _extra_of(req)
         if extra == "test":
             continue

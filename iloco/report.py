@@ -982,6 +982,79 @@ def offset_section(run: RunFolder) -> str:
     return _table(["offset", "ms", "score", "pairs", "ok", "note"], rows, attrs='class="offset"')
 
 
+def _read_mesh(path: Path):
+    """The run's mesh (PLY) as :class:`iloco.mapping.tsdf.Mesh` (Open3D reads it)."""
+    from iloco.mapping.tsdf import Mesh
+    from iloco.optional import require
+
+    o3d = require("dense", "the report's mesh pictures")
+    m = o3d.io.read_triangle_mesh(str(path))
+    colours = None
+    if m.has_vertex_colors():
+        colours = np.clip(np.asarray(m.vertex_colors) * 255 + 0.5, 0, 255).astype(np.uint8)
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64), colours)
+
+
+def _mesh_in_reference_frame(run: RunFolder, mesh):
+    """The mesh moved by the run's own alignment to its reference, and the up there (the
+    world's own up where there is no reference: z for gravity-aligned worlds, the first
+    camera's -y otherwise)."""
+    alignment = (run.metrics or {}).get("alignment")
+    if isinstance(alignment, dict) and "rotation" in alignment:
+        T = np.eye(4)
+        T[:3, :3] = np.array(alignment["rotation"], dtype=float)
+        T[:3, 3] = np.array(alignment["translation"], dtype=float)
+        return mesh.transformed(T), run_up_axis(run)
+    world = str(
+        run.summary.get("world_frame") or (run.summary.get("fused") or {}).get("world_frame")
+    )
+    return mesh, (0.0, 0.0, 1.0) if "z-up" in world or "gravity" in world else (0.0, -1.0, 0.0)
+
+
+def dense_section(run: RunFolder) -> str:
+    """The dense map: its size, cost and agreement with the depth (and with the truth, on the
+    simulator), and pictures of it from above and in perspective."""
+    dense = run.summary.get("dense")
+    if not isinstance(dense, dict):
+        return _note("no dense map (iloco run --mesh makes one)")
+    if dense.get("mesh") is None:
+        return _note(f"no dense map: {dense.get('why', 'not made')}")
+    agree = dense.get("depth_agreement") or {}
+    items: list[tuple[str, Any]] = [
+        ("voxel", _num(100 * dense["voxel_m"], 1, " cm")),
+        ("keyframes fused", dense.get("fused")),
+        ("triangles", f"{dense.get('triangles', 0):,}"),
+        ("extent", " × ".join(f"{v:.2f}" for v in dense.get("extent_m", [])) + " m"),
+        ("area", _num(dense.get("area_m2"), 1, " m²")),
+        ("memory (voxel blocks)", _num(dense.get("memory_bytes", 0) / 1e6, 1, " MB")),
+        ("integration per keyframe (median)", _num(dense.get("integrate_ms_median"), 1, " ms")),
+        ("extraction", _num(dense.get("extract_s"), 2, " s")),
+        ("agreement with the depth (median |rendered − measured|)", _num(
+            None if agree.get("median_m") is None else 100 * agree["median_m"], 2, " cm")),
+    ]  # fmt: skip
+    for key, label in (("truth", ""), ("truth_without_following", " (not following the loops)")):
+        truth = dense.get(key) or {}
+        acc, comp = truth.get("accuracy"), truth.get("completeness")
+        if isinstance(acc, dict) and isinstance(comp, dict):
+            items.append((f"distance from the true surfaces, median{label}",
+                          _num(100 * acc["median_m"], 2, " cm")))  # fmt: skip
+            items.append((f"true surface within 3 cm{label}",
+                          _num(100 * comp["fraction"], 1, " %")))  # fmt: skip
+    parts = [_kv_table(items)]
+    path = run.path / run_files.MESH
+    if path.is_file():
+        try:
+            from iloco.mapping.render import png_bytes, render
+
+            mesh, up = _mesh_in_reference_frame(run, _read_mesh(path))
+            for view, alt in (("top", "the mesh from above"), ("perspective", "the mesh")):
+                data = base64.b64encode(png_bytes(render(mesh, view, up))).decode("ascii")
+                parts.append(f'<img alt="{alt}" src="data:image/png;base64,{data}">')
+        except ImportError as err:  # MissingPart: the dense extra is not installed here
+            parts.append(_note(f"no pictures of the mesh: {err}"))
+    return "".join(parts)
+
+
 def run_sections(run: RunFolder, scores: RunScores, level: int = 2) -> str:
     """Every section of one run, headed at ``level``."""
     h = f"h{level}"
@@ -991,6 +1064,8 @@ def run_sections(run: RunFolder, scores: RunScores, level: int = 2) -> str:
     parts.append(f"<{h}>Accuracy</{h}>" + accuracy_section(run, scores, sub))
     parts.append(f"<{h}>Tracking</{h}>" + tracking_section(run))
     parts.append(f"<{h}>Loop closures</{h}>" + loop_section(run))
+    if "dense" in run.summary:
+        parts.append(f"<{h}>Dense map</{h}>" + dense_section(run))
     parts.append(f"<{h}>Camera–IMU time offset</{h}>" + offset_section(run))
     parts.append(f"<{h}>Timing</{h}>" + timing_section(run))
     parts.append(f"<{h}>Drops and latency</{h}>" + live_section(run))

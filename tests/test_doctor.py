@@ -76,6 +76,21 @@ def test_an_extra_outside_its_bounds_is_a_warning_not_a_failure():
     assert rows[0].section == "extra viewer"
 
 
+def test_a_requirement_for_another_platform_is_not_checked_here():
+    """The dense extra takes open3d-cpu on Linux x86_64 and open3d elsewhere: only this
+    platform's one is checked, never the other as a missing required dependency."""
+    here = 'extra == "dense" and sys_platform == "linux" and platform_machine == "x86_64"'
+    there = 'extra == "dense" and (sys_platform != "linux" or platform_machine != "x86_64")'
+    reqs = [Requirement(f"open3d-cpu>=0.20,<0.21; {here}"), Requirement(f"open3d>=0.20; {there}")]
+    rows = doctor.dependency_checks(reqs, {"open3d-cpu": "0.20.0"}.get)
+    import platform
+    import sys
+
+    if sys.platform == "linux" and platform.machine() == "x86_64":
+        assert [(r.name, r.status) for r in rows] == [("open3d-cpu", doctor.OK)]
+    assert not any(r.required for r in rows)
+
+
 def test_the_doctor_fails_when_a_required_dependency_is_missing(monkeypatch):
     real = doctor._installed_version
     monkeypatch.setattr(doctor, "_installed_version", lambda d: None if d == "gtsam" else real(d))

@@ -101,6 +101,26 @@ def test_iloco_mesh_with_the_reference_poses_agrees_with_ours(meshed) -> None:
     assert diff["median_m"] < 0.01
 
 
+def test_the_report_shows_the_mesh_from_above_and_in_perspective(meshed) -> None:
+    import base64
+
+    import cv2
+
+    out, _ = meshed
+    result = runner.invoke(app, ["report", str(out / "run")])
+    assert result.exit_code == 0, result.output
+    page = (out / "run" / "report.html").read_text()
+    assert "<h2>Dense map</h2>" in page and "true surface within 3 cm" in page
+    for alt in ("the mesh from above", "the mesh"):
+        prefix = f'<img alt="{alt}" src="data:image/png;base64,'
+        start = page.index(prefix) + len(prefix)
+        data = base64.b64decode(page[start : page.index('"', start)])
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        # A picture of something: not all background, not all one colour.
+        assert image.shape == (480, 640, 3)
+        assert 0.05 < np.mean(image.min(axis=2) < 250) < 0.98 and image.std() > 10
+
+
 def test_iloco_mesh_refuses_a_folder_that_is_not_a_run(tmp_path) -> None:
     result = runner.invoke(app, ["mesh", str(tmp_path), "--out", str(tmp_path / "m.ply")])
     assert result.exit_code != 0 and "not a run folder" in result.output
