@@ -85,6 +85,12 @@ def fuse_keyframes(
     return dense, cost
 
 
+def live_config(config: DenseMapConfig | None) -> DenseMapConfig:
+    """The settings of the live map: the run's, at the live voxel size."""
+    config = config or DenseMapConfig()
+    return config.model_copy(update={"voxel_m": config.live_voxel_m})
+
+
 class DenseFollower:
     """The session's dense map kept up to date on a worker thread.
 
@@ -146,6 +152,7 @@ class DenseFollower:
                     self.dense.add(kf.index, frame, self.store.pose(kf.index))
                     self.cost.integrate_s.append(time.perf_counter() - start)
                     changed = True
+                    time.sleep(0)  # the engine holds the GIL: let tracking in between frames
                 self._next += 1
             self.cost.fused = len(self.dense)
             return changed

@@ -14,7 +14,8 @@ Entities, all on the timeline ``capture_time`` (the event's capture time, second
 ``world/trajectory/final``             the final trajectory, at the end
 ``world/map``                          the front end's map points, at keyframes
 ``world/mesh``                         the dense map (``mesh``): static, the latest one, updated
-                                       by its worker about every second and at the end
+                                       by its worker every ``dense.update_period_s`` (2 s) at
+                                       ``dense.live_voxel_m`` (5 cm), and at the end
 ``imu/gyro``, ``imu/accel``            IMU plots (x, y, z), sent in columns every ``imu_batch_s``
 ``status/tracking``, ``events``        tracking state changes; loop closures and the end
 ``status/inliers``, ``status/latency_ms``  per frame
@@ -450,9 +451,10 @@ class RerunSink:
         if store is None:  # a front end alone keeps no keyframes
             self.mesh = False
             return
-        from iloco.mapping.keyframe_map import DenseFollower
+        from iloco.mapping.keyframe_map import DenseFollower, live_config
 
-        self._follower = DenseFollower(store, self.mesh_config, on_update=self._log_mesh)
+        config = live_config(self.mesh_config)
+        self._follower = DenseFollower(store, config, on_update=self._log_mesh)
 
     def _log_mesh(self, mesh, cost=None) -> None:
         """The dense map as it is now (from the follower's thread; rerun's stream takes logs

@@ -59,7 +59,8 @@ def test_run_mesh_is_within_1_5_cm_of_the_true_surfaces_and_covers_90_percent(me
 
 def test_the_live_mesh_is_in_the_saved_viewer_recording(meshed) -> None:
     """The viewer's ``world/mesh``, read back from the ``.rrd``: the map at the end (the
-    follower's, fused along the way and again where the poses moved) is the run's mesh."""
+    follower's, fused along the way and again where the poses moved, at the live voxel size)
+    covers what the run's mesh covers."""
     pytest.importorskip("rerun", reason="rerun-sdk is the 'viewer' extra")
     from rerun.chunk import RrdReader
 
@@ -72,7 +73,7 @@ def test_the_live_mesh_is_in_the_saved_viewer_recording(meshed) -> None:
     assert logged, "no mesh in the recording"
     final = np.array(logged[-1])
     ours = _read_mesh(out / "run" / "mesh.ply")
-    assert abs(len(final) - len(ours.vertices)) <= 0.1 * len(ours.vertices)
+    assert 0.05 * len(ours.vertices) < len(final) < len(ours.vertices)  # 5 cm voxels, not 2
     lo, hi = ours.extent()
     assert np.allclose(final.min(axis=0), lo, atol=0.1) and np.allclose(
         final.max(axis=0), hi, atol=0.1
