@@ -106,6 +106,22 @@ def run_stray(out: Path) -> dict:
     }  # fmt: skip
 
 
+def write_pictures(folder: Path) -> list[Path]:
+    """The room's mesh from above and in perspective (in the truth's frame), for the docs."""
+    from iloco.mapping.render import png_bytes, render
+    from iloco.report import _mesh_in_reference_frame, _read_mesh, load_run
+
+    run = load_run(folder)
+    mesh, up = _mesh_in_reference_frame(run, _read_mesh(folder / "mesh.ply"))
+    out = []
+    for view in ("top", "perspective"):
+        path = ROOT / "docs" / "images" / f"dense-room-{view}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(png_bytes(render(mesh, view, up)))
+        out.append(path)
+    return out
+
+
 def _cm(value) -> str:
     return "-" if value is None else f"{100 * value:.2f}"
 
@@ -125,6 +141,9 @@ def main() -> None:
         rows = list(pool.map(lambda cs: run_sim(cs[0], cs[1], args.out), jobs))
     if "stray" in cases:
         rows.append(run_stray(args.out))
+    if ("room", 0) in jobs:
+        for path in write_pictures(args.out / "room-seed0"):
+            print(f"wrote {path}")
     table = Table(title="dense map (2 cm voxels unless said)")
     for col in (
         "case", "seed", "ATE cm", "loops", "accuracy cm", "complete %", "not following: acc cm / %",

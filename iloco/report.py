@@ -1011,6 +1011,17 @@ def _mesh_in_reference_frame(run: RunFolder, mesh):
     return mesh, (0.0, 0.0, 1.0) if "z-up" in world or "gravity" in world else (0.0, -1.0, 0.0)
 
 
+def _extent_text(mesh, up) -> str:
+    """The mesh's size across, along and up (the bounding box in the horizontal plane's
+    principal directions, so that a room not aligned with the axes is measured right)."""
+    up_v = np.asarray(up, dtype=float) / np.linalg.norm(up)
+    flat = mesh.vertices - np.outer(mesh.vertices @ up_v, up_v)
+    centred = flat - flat.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred[:: max(1, len(centred) // 20000)], full_matrices=False)
+    spans = [float(np.ptp(mesh.vertices @ a)) for a in (axes[0], axes[1], up_v)]
+    return f"{spans[0]:.2f} × {spans[1]:.2f} m, {spans[2]:.2f} m high"
+
+
 def dense_section(run: RunFolder) -> str:
     """The dense map: its size, cost and agreement with the depth (and with the truth, on the
     simulator), and pictures of it from above and in perspective."""
@@ -1047,6 +1058,7 @@ def dense_section(run: RunFolder) -> str:
             from iloco.mapping.render import png_bytes, render
 
             mesh, up = _mesh_in_reference_frame(run, _read_mesh(path))
+            parts.append(_note(f"the room's extent: {_extent_text(mesh, up)}"))
             for view, alt in (("top", "the mesh from above"), ("perspective", "the mesh")):
                 data = base64.b64encode(png_bytes(render(mesh, view, up))).decode("ascii")
                 parts.append(f'<img alt="{alt}" src="data:image/png;base64,{data}">')
