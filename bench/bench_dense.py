@@ -72,36 +72,34 @@ def run_sim(case: str, seed: int, out: Path) -> dict:
     return row
 
 
-def _read_mesh(path: Path):
-    import open3d as o3d
-
-    from iloco.mapping.tsdf import Mesh
-
-    m = o3d.io.read_triangle_mesh(str(path))
-    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64))
-
-
 def run_stray(out: Path) -> dict:
     from iloco.eval.mesh import mesh_difference
 
     source = SHARED / "iphone-stray-16s"
     if not source.exists():
         return {"case": "stray", "skipped": f"{source} not found"}
+    from iloco.mapping.export import write_mesh
+    from iloco.mapping.from_run import mesh_from_run
+
     folder = out / "stray"
     wall = _iloco("run", str(source), "--out", str(folder), "--mesh")
-    ours, arkit = folder / "mesh-ours.ply", folder / "mesh-arkit.ply"
-    _iloco("mesh", str(folder), "--out", str(ours))
-    _iloco("mesh", str(folder), "--out", str(arkit), "--trajectory", str(folder / "reference.tum"))
+    ours = mesh_from_run(folder)
+    arkit = mesh_from_run(folder, trajectory=folder / "reference.tum")
+    write_mesh(folder / "mesh-ours.ply", ours.mesh)
+    write_mesh(folder / "mesh-arkit.ply", arkit.mesh)
     metrics = json.loads((folder / "metrics.json").read_text())
     a = metrics["alignment"]
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = np.array(a["rotation"]), np.array(a["translation"])
-    diff = mesh_difference(_read_mesh(ours).transformed(T), _read_mesh(arkit))
+    diff = mesh_difference(ours.mesh.transformed(T), arkit.mesh)
     dense = json.loads((folder / "run.json").read_text())["dense"]
     return {
         "case": "stray", "seed": None, "wall_s": wall,
         "ate_cm": 100 * metrics["ate"]["rmse"],
+        "frames_fused": ours.frames,
         "ours_vs_arkit": diff,
+        "agreement_ours": ours.depth_agreement,
+        "agreement_arkit": arkit.depth_agreement,
         "dense": {k: v for k, v in dense.items() if k != "mesh"},
     }  # fmt: skip
 

@@ -1172,6 +1172,12 @@ def mesh_command(
         f"({1e3 * made.integrate_s / made.frames:.0f} ms a frame), {len(mesh):,} triangles "
         f"extracted in {made.extract_s:.2f} s: {out}"
     )
+    agree = made.depth_agreement.get("median_m")
+    if agree is not None:
+        console.print(
+            f"agreement with the depth: median |rendered - measured| {100 * agree:.2f} cm "
+            f"over {made.depth_agreement['frames']} frames"
+        )
     if points is not None:
         write_ply(points, mesh, points_only=True)
         console.print(f"point cloud: {points}")

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.config import DenseMapConfig, load_config
+from iloco.eval.mesh import depth_agreement
 from iloco.geometry import rotation_angle
 from iloco.mapping.export import View
 from iloco.mapping.tsdf import DenseMap, Mesh
@@ -38,6 +39,13 @@ class RunMesh:
     integrate_s: float
     extract_s: float
     views: list[View] = field(default_factory=list)
+    #: Median |depth rendered from the mesh - depth measured| and more
+    #: (:func:`iloco.eval.mesh.depth_agreement`) over up to ``AGREEMENT_VIEWS`` fused frames.
+    depth_agreement: dict = field(default_factory=dict)
+
+
+#: Fused frames kept (depth only) to measure the mesh's agreement with the depth.
+AGREEMENT_VIEWS = 40
 
 
 def _time_offset(files: RunFiles) -> float:
@@ -94,6 +102,8 @@ def mesh_from_run(
     source = open_source(spec, **run_config.source.options)
     dense = DenseMap(config)
     views: list[View] = []
+    checks: list[tuple[RgbdFrame, FloatArray]] = []  # every k-th fused frame, depth only
+    stride = 1
     last: FloatArray | None = None
     integrate = 0.0
     for event in source.events():
@@ -117,8 +127,17 @@ def mesh_from_run(
         integrate += time.perf_counter() - start
         if keep_views:
             views.append(View(len(dense) - 1, event, poses.poses[j]))
+        if (len(dense) - 1) % stride == 0:
+            depth_only = RgbdFrame(
+                event.t, event.depth_intrinsics, None, event.depth, event.confidence
+            )
+            checks.append((depth_only, poses.poses[j]))
+            if len(checks) > 2 * AGREEMENT_VIEWS:  # keep half, take half as many from now on
+                checks, stride = checks[::2], 2 * stride
     if not len(dense):
         raise ValueError(f"{run_dir}: no frame with depth matched the trajectory's times")
     start = time.perf_counter()
     mesh = dense.mesh()
-    return RunMesh(mesh, dense, len(dense), integrate, time.perf_counter() - start, views)
+    extract = time.perf_counter() - start
+    agreement = depth_agreement(mesh, checks[:: max(1, len(checks) // AGREEMENT_VIEWS)])
+    return RunMesh(mesh, dense, len(dense), integrate, extract, views, agreement)
