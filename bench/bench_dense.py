@@ -63,6 +63,13 @@ def run_sim(case: str, seed: int, out: Path) -> dict:
     run = json.loads((folder / "run.json").read_text())
     metrics = json.loads((folder / "metrics.json").read_text())
     dense = run["dense"]
+    # Memory per cubic metre of the room as mapped (its box in the truth's frame).
+    from iloco.report import _mesh_in_reference_frame, _read_mesh, load_run
+
+    mesh, up = _mesh_in_reference_frame(load_run(folder), _read_mesh(folder / "mesh.ply"))
+    box = mesh.box_size(up)
+    dense["box_m"] = list(box)
+    dense["memory_bytes_per_m3_box"] = dense["memory_bytes"] / float(np.prod(box))
     row = {
         "case": case, "seed": seed, "wall_s": wall,
         "ate_cm": 100 * metrics["ate"]["rmse"],
@@ -160,7 +167,7 @@ def main() -> None:
         unf = "-"
         if un and "accuracy" in un:
             unf = f"{_cm(un['accuracy']['median_m'])} / {100 * un['completeness']['fraction']:.1f}"
-        per_m3 = d.get("memory_bytes_per_m3")
+        per_m3 = d.get("memory_bytes_per_m3_box", d.get("memory_bytes_per_m3"))
         table.add_row(
             r["case"], str(r.get("seed")), f"{r['ate_cm']:.2f}", str(r.get("loops", "-")),
             _cm(acc), "-" if comp is None else f"{100 * comp:.1f}", unf,

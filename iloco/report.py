@@ -1012,14 +1012,9 @@ def _mesh_in_reference_frame(run: RunFolder, mesh):
 
 
 def _extent_text(mesh, up) -> str:
-    """The mesh's size across, along and up (the bounding box in the horizontal plane's
-    principal directions, so that a room not aligned with the axes is measured right)."""
-    up_v = np.asarray(up, dtype=float) / np.linalg.norm(up)
-    flat = mesh.vertices - np.outer(mesh.vertices @ up_v, up_v)
-    centred = flat - flat.mean(axis=0)
-    _, _, axes = np.linalg.svd(centred[:: max(1, len(centred) // 20000)], full_matrices=False)
-    spans = [float(np.ptp(mesh.vertices @ a)) for a in (axes[0], axes[1], up_v)]
-    return f"{spans[0]:.2f} × {spans[1]:.2f} m, {spans[2]:.2f} m high"
+    """The mesh's size across, along and up (:meth:`iloco.mapping.tsdf.Mesh.box_size`)."""
+    a, b, h = mesh.box_size(up)
+    return f"{a:.2f} × {b:.2f} m, {h:.2f} m high"
 
 
 def dense_section(run: RunFolder) -> str:

@@ -55,6 +55,18 @@ class Mesh:
             return np.zeros(3), np.zeros(3)
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
+    def box_size(self, up) -> tuple[float, float, float]:
+        """Its size along the horizontal plane's two principal directions and along ``up``
+        (a bounding box that fits a room however it lies in the world's axes)."""
+        up_v = np.asarray(up, dtype=float) / np.linalg.norm(up)
+        if not len(self.vertices):
+            return 0.0, 0.0, 0.0
+        flat = self.vertices - np.outer(self.vertices @ up_v, up_v)
+        centred = (flat - flat.mean(axis=0))[:: max(1, len(flat) // 20000)]
+        _, _, axes = np.linalg.svd(centred, full_matrices=False)
+        a, b, h = (float(np.ptp(self.vertices @ d)) for d in (axes[0], axes[1], up_v))
+        return a, b, h
+
     def area(self) -> float:
         """Surface area (m^2)."""
         return float(self.triangle_areas().sum())

@@ -111,3 +111,22 @@ def test_a_mesh_moved_by_a_transform_and_back_is_the_same() -> None:
     back = mesh.transformed(T).transformed(np.linalg.inv(T))
     assert np.allclose(back.vertices, mesh.vertices)
     assert mesh.transformed(T).area() == pytest.approx(mesh.area())
+
+
+def test_box_size_measures_a_room_however_it_lies_in_the_axes() -> None:
+    """Corners of a 6 x 4 x 2.5 m box turned 30 deg about z: its size, not the axes' box."""
+    corners = np.array([[x, y, z] for x in (0, 6) for y in (0, 4) for z in (0, 2.5)], float)
+    edges = np.vstack(
+        [
+            corners[i] + t * (corners[j] - corners[i])
+            for i in range(8)
+            for j in range(8)
+            for t in np.linspace(0, 1, 30)
+            if np.sum(corners[i] != corners[j]) == 1
+        ]
+    )
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    turned = edges @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    mesh = Mesh(turned, np.zeros((0, 3), np.int64))
+    a, b, h = mesh.box_size((0, 0, 1))
+    assert (a, b, h) == pytest.approx((6.0, 4.0, 2.5), abs=1e-6)
