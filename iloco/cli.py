@@ -1085,7 +1085,11 @@ def demo_command(
     console.print(
         f"outputs in {folder}/: session.mcap (the recording), trajectory.tum, "
         "trajectory_online.tum, reference.tum, metrics.json, eval.png, run.json"
+        + (", mesh.ply (the dense map)" if (folder / "mesh.ply").is_file() else "")
     )
+    dense = result.run_summary.get("dense")
+    if dense is not None:
+        console.print(_dense_line(dense))
     from iloco.report import write_report
 
     try:
