@@ -122,6 +122,61 @@ def test_the_report_shows_the_mesh_from_above_and_in_perspective(meshed) -> None
         assert 0.05 < np.mean(image.min(axis=2) < 250) < 0.98 and image.std() > 10
 
 
+def test_the_run_exports_reproject_a_frame_into_the_next_within_2_px(meshed) -> None:
+    """``iloco mesh --nerfstudio --colmap`` on the run (colour 480x270, depth 240x135): the
+    first frame's depth, projected into the second with each export's own pose and camera,
+    lands where the run's trajectory and the colour intrinsics put it."""
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap reads the COLMAP model back")
+    import cv2
+
+    from iloco.geometry import invert_pose, transform_points
+    from iloco.mapping.export import CV_TO_GL
+
+    out, _ = meshed
+    ns, col = out / "ns", out / "colmap"
+    args = ["mesh", str(out / "run"), "--out", str(out / "m.ply"), "--nerfstudio", str(ns)]
+    result = runner.invoke(app, [*args, "--colmap", str(col)])
+    assert result.exit_code == 0, result.output
+    frames = json.loads((ns / "transforms.json").read_text())["frames"]
+    assert len(frames) >= 3
+    a, b = frames[0], frames[1]
+    depth = cv2.imread(str(ns / a["depth_file_path"]), cv2.IMREAD_UNCHANGED)[::6, ::6] / 1000.0
+    v, u = np.mgrid[0 : a["h"] : 6, 0 : a["w"] : 6]
+    ok = depth > 0
+    cam = np.stack(
+        [(u[ok] - a["cx"]) / a["fl_x"], (v[ok] - a["cy"]) / a["fl_y"], np.ones(ok.sum())], 1
+    )
+    world = transform_points(np.array(a["transform_matrix"]) @ CV_TO_GL, cam * depth[ok][:, None])
+    T_b = np.array(b["transform_matrix"]) @ CV_TO_GL
+    in_b = transform_points(invert_pose(T_b), world)
+    ns_px = np.stack(
+        [
+            b["fl_x"] * in_b[:, 0] / in_b[:, 2] + b["cx"],
+            b["fl_y"] * in_b[:, 1] / in_b[:, 2] + b["cy"],
+        ],
+        1,
+    )
+    rec = pycolmap.Reconstruction(str(col / "sparse" / "0"))
+    image = {im.name: im for im in rec.images.values()}[b["file_path"].split("/")[-1]]
+    pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+    col_px = rec.cameras[image.camera_id].img_from_cam(
+        transform_points(np.vstack([pose.matrix(), [0, 0, 0, 1]]), world)
+    )
+    inside = (
+        (ns_px[:, 0] >= 0) & (ns_px[:, 0] < b["w"]) & (ns_px[:, 1] >= 0) & (ns_px[:, 1] < b["h"])
+    )
+    assert inside.sum() > 50
+    assert np.abs(col_px[inside] - ns_px[inside]).max() < 2.0
+    # And the colour there is the same surface's: the two pictures agree where it lands.
+    img_a = cv2.imread(str(ns / a["file_path"])).astype(float)
+    img_b = cv2.imread(str(ns / b["file_path"])).astype(float)
+    pa = np.stack([u[ok], v[ok]], 1)[inside]
+    pb = np.round(ns_px[inside]).astype(int).clip(0, [b["w"] - 1, b["h"] - 1])
+    diff = np.abs(img_a[pa[:, 1], pa[:, 0]] - img_b[pb[:, 1], pb[:, 0]]).mean()
+    shuffled = np.abs(img_a[pa[:, 1], pa[:, 0]] - img_b[pb[::-1, 1], pb[::-1, 0]]).mean()
+    assert diff < 0.6 * shuffled
+
+
 def test_iloco_mesh_refuses_a_folder_that_is_not_a_run(tmp_path) -> None:
     result = runner.invoke(app, ["mesh", str(tmp_path), "--out", str(tmp_path / "m.ply")])
     assert result.exit_code != 0 and "not a run folder" in result.output
