@@ -276,12 +276,13 @@ class DenseMapConfig(_Model):
     #: A loop moved a fused keyframe (or a point 2 m before it) by more than this many
     #: voxels: the map is fused again from the new poses.
     refuse_above_voxels: float = Field(0.5, ge=0)
-    #: The live map (viewer) is brought up to date this often (s), at this voxel size (m):
-    #: Open3D holds the GIL while it fuses and meshes, so the live map is coarser than the
-    #: final one (5 cm: a room's mesh in about 0.1 s instead of 0.7 s) to keep tracking's
-    #: frame latency (bench/bench_latency.py --mesh).
-    update_period_s: float = Field(2.0, gt=0)
+    #: The live map (viewer) is brought up to date this often (s), at this voxel size (m),
+    #: on this worker: Open3D holds the GIL while it fuses and meshes, so it works in a
+    #: process of its own ("thread" and "inline" take turns with tracking); 5 cm keeps the
+    #: mesh sent back each second small (a room: about 100 k triangles, 3 MB).
+    update_period_s: float = Field(1.0, gt=0)
     live_voxel_m: float = Field(0.05, gt=0)
+    live_executor: Literal["process", "thread", "inline"] = "process"
 
 
 class SourceConfig(_Model):

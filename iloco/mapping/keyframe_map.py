@@ -4,7 +4,8 @@ poses, and fused again when a loop moves them.
 :func:`fuse_keyframes` builds it once (the end of a run: ``iloco run --mesh``);
 :class:`DenseFollower` keeps one up to date while the session runs (new keyframes fused as
 they come, the whole map fused again after a "graph moved" event that moved a keyframe by more
-than ``refuse_above_voxels``), on its own thread beside tracking, so tracking never waits for it.
+than ``refuse_above_voxels``) on a worker process beside tracking, so tracking never waits for
+it (Open3D holds the GIL while it works).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -91,13 +93,53 @@ def live_config(config: DenseMapConfig | None) -> DenseMapConfig:
     return config.model_copy(update={"voxel_m": config.live_voxel_m})
 
 
-class DenseFollower:
-    """The session's dense map kept up to date on a worker thread.
+class DenseTenant:
+    """The live dense map where it runs (a worker process: Open3D holds the GIL while it
+    fuses and meshes, so on a thread it would take turns with tracking). Frames come as the
+    paths of the keyframe store's picture files, so requests stay small."""
 
-    Every ``update_period_s`` it fuses the keyframes added since, and after a "graph moved"
-    event (or when asked for the final mesh) fuses everything again if a keyframe moved by more
-    than ``refuse_above_voxels`` voxels. ``on_update(mesh, cost)`` is called from the worker
-    after each change (a viewer shows it). :meth:`close` stops it.
+    def __init__(self, config: dict) -> None:
+        self.dense = DenseMap(DenseMapConfig(**config))
+        self.paths: dict[int, str] = {}
+        self.integrate_s: list[float] = []
+
+    @staticmethod
+    def _frame(path: str):
+        from iloco.keyframes import frame_from_pictures
+
+        with np.load(path) as data:
+            return frame_from_pictures(data)
+
+    def handle(self, method: str, args: tuple):
+        if method == "add":
+            key, path, T = args
+            start = time.perf_counter()
+            self.dense.add(key, self._frame(path), T)
+            self.integrate_s.append(time.perf_counter() - start)
+            self.paths[key] = path
+            return None
+        if method == "refuse":
+            (poses,) = args
+            start = time.perf_counter()
+            self.dense.refuse(poses, lambda key: self._frame(self.paths[key]))
+            return time.perf_counter() - start
+        if method == "mesh":
+            mesh = self.dense.mesh()
+            per = self.integrate_s[:]
+            return mesh, per
+        raise ValueError(f"unknown request {method!r}")
+
+
+class DenseFollower:
+    """The session's dense map kept up to date beside tracking.
+
+    Every ``update_period_s`` (on a thread of its own) it hands the keyframes whose pictures
+    are on disk to a :class:`DenseTenant` on a worker (``dense.live_executor``: a process by
+    default), and, after a "graph moved" event that moved a fused keyframe by more than
+    ``refuse_above_voxels`` voxels, asks it to fuse everything again at the new poses; then
+    asks for the mesh, and hands it to ``on_update(mesh, cost)`` when it comes (a viewer
+    shows it). :meth:`final` is the map with every keyframe at the poses of now; :meth:`close`
+    stops it.
     """
 
     def __init__(
@@ -106,17 +148,26 @@ class DenseFollower:
         config: DenseMapConfig | None = None,
         on_update: Callable[[Mesh, FusionCost], None] | None = None,
     ) -> None:
+        from iloco.workers import BackEndWorker
+
         self.store = store
         self.config = config or DenseMapConfig()
         self.period_s = self.config.update_period_s
         self.refuse_above_m = self.config.refuse_above_voxels * self.config.voxel_m
         self.on_update = on_update
-        self.dense = DenseMap(self.config)
         self.cost = FusionCost()
+        #: The poses the tenant fused each keyframe at (what a move is measured against).
+        self.poses: dict[int, FloatArray] = {}
+        self.mesh: Mesh | None = None
+        self._worker = BackEndWorker(
+            "dense", partial(DenseTenant, self.config.model_dump()),
+            executor=self.config.live_executor, apply="asap",
+        )  # fmt: skip
+        self._asked = 0
         self._next = 0  # the next keyframe index to look at
         self._moved = threading.Event()
         self._stop = threading.Event()
-        self._lock = threading.Lock()  # one fusion at a time (worker and final call)
+        self._lock = threading.Lock()  # one step at a time (its thread and the final call)
         store.on_graph_moved(self._graph_moved)
         self._thread = threading.Thread(target=self._loop, name="iloco-dense", daemon=True)
         self._thread.start()
@@ -127,54 +178,73 @@ class DenseFollower:
     def _loop(self) -> None:
         while not self._stop.wait(self.period_s):
             try:
-                if self.step():
-                    if self.on_update is not None:
-                        self.on_update(self.dense.mesh(), self.cost)
+                self.step()
             except Exception:  # the map must never stop the session
                 log.exception("dense map update failed")
 
-    def step(self) -> bool:
-        """Fuse what is new, fuse again what moved; whether the map changed."""
+    def step(self, wait: bool = False) -> bool:
+        """Send what is new (and a refusion where the graph moved), ask for the mesh, take
+        in the meshes that have come (all outstanding with ``wait``); whether a new mesh
+        came."""
         with self._lock:
-            changed = False
+            sent = False
             if self._moved.is_set():
                 self._moved.clear()
-                changed |= self._refuse_if_moved()
-            while self._next < len(self.store):
+                sent |= self._refuse_if_moved()
+            images = self.store.images
+            while images is not None and self._next < len(self.store):
                 kf = self.store[self._next]
                 if kf.has_images:
-                    try:
-                        frame = self.store.frame(kf.index)
-                    except KeyError:
-                        self._next += 1
-                        continue
-                    start = time.perf_counter()
-                    self.dense.add(kf.index, frame, self.store.pose(kf.index))
-                    self.cost.integrate_s.append(time.perf_counter() - start)
-                    changed = True
-                    time.sleep(0)  # the engine holds the GIL: let tracking in between frames
+                    path = images.path(kf.index)
+                    if not path.is_file():
+                        if kf.index in images.failed:
+                            self._next += 1
+                            continue
+                        break  # not written yet: next time
+                    T = self.store.pose(kf.index)
+                    self._worker.call("add", kf.index, str(path), T)
+                    self.poses[kf.index] = T
+                    sent = True
                 self._next += 1
-            self.cost.fused = len(self.dense)
-            return changed
+            if sent:
+                self._asked += 1
+                self._worker.ask(self._asked, "mesh")
+            results = self._worker.drain() if wait else self._worker.due()
+            for result in results:
+                self._took(result.value)
+            return bool(results)
+
+    def _took(self, value) -> None:
+        mesh, integrate_s = value
+        self.mesh = mesh
+        self.cost.integrate_s = list(integrate_s)
+        self.cost.fused = len(self.poses)
+        if self.on_update is not None:
+            self.on_update(mesh, self.cost)
 
     def _refuse_if_moved(self) -> bool:
-        poses = {key: self.store.pose(key) for key in self.dense.poses}
-        if self.dense.max_shift(poses) <= self.refuse_above_m:
+        poses = {key: self.store.pose(key) for key in self.poses}
+        probe = DenseMap(self.config)
+        probe.poses = self.poses
+        if probe.max_shift(poses) <= self.refuse_above_m:
             return False
-        start = time.perf_counter()
-        self.dense.refuse(poses, self.store.frame)
+        self._worker.call("refuse", poses)
+        self.poses = poses
         self.cost.refusions += 1
-        self.cost.refuse_s.append(time.perf_counter() - start)
         return True
 
     def final(self) -> Mesh:
-        """The map with every keyframe, at the poses of now."""
-        self._moved.set()
+        """The map with every keyframe, at the poses of now (waited for)."""
         if self.store.images is not None:
             self.store.images.flush()
-        self.step()
-        return self.dense.mesh()
+        self._moved.set()
+        with self._lock:
+            self._asked += 1
+            self._worker.ask(self._asked, "mesh")
+        self.step(wait=True)
+        return self.mesh if self.mesh is not None else DenseMap(self.config).mesh()
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=30)
+        self._worker.close()

@@ -14,8 +14,8 @@ Entities, all on the timeline ``capture_time`` (the event's capture time, second
 ``world/trajectory/final``             the final trajectory, at the end
 ``world/map``                          the front end's map points, at keyframes
 ``world/mesh``                         the dense map (``mesh``): static, the latest one, updated
-                                       by its worker every ``dense.update_period_s`` (2 s) at
-                                       ``dense.live_voxel_m`` (5 cm), and at the end
+                                       by its worker process every ``dense.update_period_s``
+                                       (1 s) at ``dense.live_voxel_m`` (5 cm), and at the end
 ``imu/gyro``, ``imu/accel``            IMU plots (x, y, z), sent in columns every ``imu_batch_s``
 ``status/tracking``, ``events``        tracking state changes; loop closures and the end
 ``status/inliers``, ``status/latency_ms``  per frame
@@ -495,8 +495,9 @@ class RerunSink:
             if self.worker is not None:
                 self.worker.close()
             if self._follower is not None:  # the map at the final poses, then stop it
+                final = self._follower.final()
                 self._follower.close()
-                self._log_mesh(self._follower.final())
+                self._log_mesh(final)
             rec.set_time(TIMELINE, duration=self._t)
             self._flush_imu()
             self._flush_segment()

@@ -192,9 +192,10 @@ def _wall(t: float) -> RgbdFrame:
     return RgbdFrame(t, K, None, depth, np.full(depth.shape, 2, np.uint8))
 
 
-def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path) -> None:
-    """A real keyframe store (pictures on disk) whose graph a "loop" moves 20 cm: the map
-    follows; a move under half a voxel does not cost a refusion."""
+@pytest.mark.parametrize("executor", ["process", "inline"])
+def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path, executor):
+    """A real keyframe store (pictures on disk) whose graph a "loop" moves 20 cm: the map,
+    on its worker process (or inline), follows; a move under half a voxel costs no refusion."""
     shift = {"z": 0.0}
 
     def pose_of(index: int):
@@ -203,15 +204,19 @@ def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path)
         return T
 
     store = KeyframeStore(pose_of, KeyframeImages(tmp_path / "pictures"))
-    follower = DenseFollower(store, DenseMapConfig(voxel_m=0.03, colour=False, update_period_s=60))
+    config = DenseMapConfig(voxel_m=0.03, colour=False, update_period_s=60, live_executor=executor)
+    updates: list[int] = []
+    follower = DenseFollower(store, config, on_update=lambda mesh, cost: updates.append(len(mesh)))
     try:
         for i in range(3):
             store.add(i, float(i), float(i), np.eye(4), frame=_wall(float(i)))
-        assert follower.step() and follower.cost.fused == 3
-        before = follower.dense.mesh()
+        store.images.flush()
+        assert follower.step(wait=True) and follower.cost.fused == 3
+        assert len(follower.cost.integrate_s) == 3 and updates and updates[-1] > 100
+        before = follower.mesh
         shift["z"] = 0.005  # under half a voxel: no refusion
         store.graph_moved(GraphMoved(2, 1, 0.005))
-        follower.step()
+        follower.step(wait=True)
         assert follower.cost.refusions == 0
         shift["z"] = -0.2
         store.graph_moved(GraphMoved(2, 1, 0.2))
