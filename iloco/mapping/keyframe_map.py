@@ -98,7 +98,12 @@ class DenseTenant:
     fuses and meshes, so on a thread it would take turns with tracking). Frames come as the
     paths of the keyframe store's picture files, so requests stay small."""
 
-    def __init__(self, config: dict) -> None:
+    def __init__(self, config: dict, background: bool = False) -> None:
+        if background:  # a process of its own: best effort, never ahead of tracking
+            import os
+
+            os.environ["OMP_NUM_THREADS"] = "1"  # before Open3D loads: one core, not all
+            os.nice(10)
         self.dense = DenseMap(DenseMapConfig(**config))
         self.paths: dict[int, str] = {}
         self.integrate_s: list[float] = []
@@ -160,7 +165,8 @@ class DenseFollower:
         self.poses: dict[int, FloatArray] = {}
         self.mesh: Mesh | None = None
         self._worker = BackEndWorker(
-            "dense", partial(DenseTenant, self.config.model_dump()),
+            "dense",
+            partial(DenseTenant, self.config.model_dump(), self.config.live_executor == "process"),
             executor=self.config.live_executor, apply="asap",
         )  # fmt: skip
         self._asked = 0
