@@ -509,6 +509,7 @@ def run_command(
     mode = mode or slam_config.mode
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
+    _require_dense(mesh)
     make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     options = _loader_options(option)
     if slam_config.source.spec == source:  # the same source again: its options, then ours
@@ -567,6 +568,18 @@ def run_command(
     console.print(f"outputs in {out}/")
     if viewer and "web" in viewer.split(","):
         _keep_web_viewer()
+
+
+def _require_dense(mesh: bool) -> None:
+    """``--mesh`` without the dense extra fails before any work, naming the fix."""
+    if not mesh:
+        return
+    from iloco.optional import MissingPart, require
+
+    try:
+        require("dense", "--mesh")
+    except MissingPart as err:
+        _fail(str(err))
 
 
 def _dense_line(dense: dict) -> str:
@@ -904,6 +917,7 @@ def serve_command(
     if mode != "record" and mode not in FRONT_ENDS:
         _fail(f"--mode must be record or one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     slam_config = _switches(_load_slam_config(config), no_local_ba, no_loops)
+    _require_dense(mesh)
     make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     server_config = ServerConfig(
         host=host,
@@ -1042,6 +1056,7 @@ def demo_command(
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
     if duration <= 0 or speed <= 0:
         _fail("--duration and --speed must be > 0")
+    _require_dense(mesh)
     make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     console.print(
         "[bold]iloco demo[/]: simulated phone -> loopback TCP -> stream server (recording) -> "

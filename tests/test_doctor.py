@@ -157,6 +157,15 @@ def test_the_cli_reports_a_missing_extra_without_a_traceback(monkeypatch, capsys
     assert "pip install 'iloco[viewer]'" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("command", [["run", "sim:room-loop"], ["demo"], ["serve"]])
+def test_mesh_without_the_dense_extra_fails_before_any_work(monkeypatch, tmp_path, command):
+    _pretend_missing(monkeypatch, "open3d")
+    result = runner.invoke(app, [*command, "--mesh", "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert "pip install 'iloco[dense]'" in result.output
+    assert not (tmp_path / "out").exists()  # nothing ran
+
+
 def test_serve_refuses_a_missing_extra_before_any_phone_connects(monkeypatch, capsys):
     """serve makes its sinks per phone session, on the runner's thread: the check is up front."""
     import typer
