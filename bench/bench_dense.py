@@ -13,12 +13,14 @@ the default voxel (2 cm), scored from its ``run.json`` ``dense``:
 - cost: time per integrated keyframe, extraction, memory of the voxel blocks per cubic metre
   of the mesh's bounding box.
 
-**stray**: the real 16 s Stray walk (depth only): ``iloco run`` (fused, depth ICP front end),
-then ``iloco mesh`` twice over the same frames, posed by our trajectory and by ARKit's
-(``--trajectory reference.tum``); ours moved by the run's SE(3) alignment to ARKit's on all
-poses; the median distance of points sampled on ours to the ARKit mesh's surface.
+**stray**, **head**: the real 16 s Stray walk (depth only: the fused mode's depth ICP front
+end) and the 3D Scanner head walk (no IMU: the VO alone, so its mesh comes from the run's
+trajectory and the source's frames): ``iloco run --mesh``, then the mesh made twice over the
+same frames, posed by our trajectory and by ARKit's (``--trajectory reference.tum``); ours
+moved by the run's SE(3) alignment to ARKit's on all poses; the median distance of points
+sampled on ours to the ARKit mesh's surface, and each mesh's agreement with the depth.
 
-    python bench/bench_dense.py                       # room seeds 0-2, loops seeds 0-2, stray
+    python bench/bench_dense.py                       # room and loops seeds 0-2, stray, head
     python bench/bench_dense.py --cases room --seeds 0
 
 Writes ``bench/results/dense.json``; run folders go to ``--out``.
@@ -79,16 +81,20 @@ def run_sim(case: str, seed: int, out: Path) -> dict:
     return row
 
 
-def run_stray(out: Path) -> dict:
+#: case -> the real recording in ../shared/data
+REAL_CASES = {"stray": "iphone-stray-16s", "head": "iphone-3dscanner-head"}
+
+
+def run_real(case: str, out: Path) -> dict:
     from iloco.eval.mesh import mesh_difference
 
-    source = SHARED / "iphone-stray-16s"
+    source = SHARED / REAL_CASES[case]
     if not source.exists():
-        return {"case": "stray", "skipped": f"{source} not found"}
+        return {"case": case, "skipped": f"{source} not found"}
     from iloco.mapping.export import write_mesh
     from iloco.mapping.from_run import mesh_from_run
 
-    folder = out / "stray"
+    folder = out / case
     wall = _iloco("run", str(source), "--out", str(folder), "--mesh")
     ours = mesh_from_run(folder)
     arkit = mesh_from_run(folder, trajectory=folder / "reference.tum")
@@ -101,7 +107,7 @@ def run_stray(out: Path) -> dict:
     diff = mesh_difference(ours.mesh.transformed(T), arkit.mesh)
     dense = json.loads((folder / "run.json").read_text())["dense"]
     return {
-        "case": "stray", "seed": None, "wall_s": wall,
+        "case": case, "seed": None, "wall_s": wall,
         "ate_cm": 100 * metrics["ate"]["rmse"],
         "frames_fused": ours.frames,
         "ours_vs_arkit": diff,
@@ -133,7 +139,7 @@ def _cm(value) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", default="room,loops,stray")
+    parser.add_argument("--cases", default="room,loops,stray,head")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once (accuracy only)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "dense-runs")
@@ -144,8 +150,9 @@ def main() -> None:
     started = time.perf_counter()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(lambda cs: run_sim(cs[0], cs[1], args.out), jobs))
-    if "stray" in cases:
-        rows.append(run_stray(args.out))
+    for case in REAL_CASES:
+        if case in cases:
+            rows.append(run_real(case, args.out))
     if ("room", 0) in jobs:
         for path in write_pictures(args.out / "room-seed0"):
             print(f"wrote {path}")

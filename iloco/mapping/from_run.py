@@ -42,6 +42,8 @@ class RunMesh:
     #: Median |depth rendered from the mesh - depth measured| and more
     #: (:func:`iloco.eval.mesh.depth_agreement`) over up to ``AGREEMENT_VIEWS`` fused frames.
     depth_agreement: dict = field(default_factory=dict)
+    #: Each fused frame's time on the trajectory's clock, by its key.
+    times: dict[int, float] = field(default_factory=dict)
 
 
 #: Fused frames kept (depth only) to measure the mesh's agreement with the depth.
@@ -102,6 +104,7 @@ def mesh_from_run(
     source = open_source(spec, **run_config.source.options)
     dense = DenseMap(config)
     views: list[View] = []
+    times: dict[int, float] = {}
     checks: list[tuple[RgbdFrame, FloatArray]] = []  # every k-th fused frame, depth only
     stride = 1
     last: FloatArray | None = None
@@ -123,6 +126,7 @@ def mesh_from_run(
             continue
         last = T_own
         start = time.perf_counter()
+        times[len(dense)] = float(poses.timestamps[j])
         dense.add(len(dense), event, poses.poses[j])
         integrate += time.perf_counter() - start
         if keep_views:
@@ -140,4 +144,4 @@ def mesh_from_run(
     mesh = dense.mesh()
     extract = time.perf_counter() - start
     agreement = depth_agreement(mesh, checks[:: max(1, len(checks) // AGREEMENT_VIEWS)])
-    return RunMesh(mesh, dense, len(dense), integrate, extract, views, agreement)
+    return RunMesh(mesh, dense, len(dense), integrate, extract, views, agreement, times)

@@ -30,12 +30,12 @@ def dense_outputs(
     """Fuse the session's keyframes at their final poses, write ``mesh.ply``, and say how
     good it is (``run.json``'s ``dense``)."""
     store: KeyframeStore | None = getattr(estimator, "keyframes", None)
-    if store is None or not len(store):
-        return {"dense": {"mesh": None, "why": "only the fused mode keeps keyframes"}}
+    if store is None or not any(kf.has_images for kf in store):
+        return _from_trajectory(config, metadata, evaluation, out)
     T_map = getattr(estimator, "T_map_from_session", None)
     dense, cost = fuse_keyframes(store, config, T_out_from_world=T_map)
     if not len(dense):
-        return {"dense": {"mesh": None, "why": "no keyframe kept depth"}}
+        return _from_trajectory(config, metadata, evaluation, out)
     start = time.perf_counter()
     mesh = dense.mesh()
     extract_s = time.perf_counter() - start
@@ -57,6 +57,33 @@ def dense_outputs(
             report["truth_without_following"] = against_truth(
                 unfollowed.mesh(), unfollowed, times, metadata, evaluation
             )
+    return {"dense": report}
+
+
+def _from_trajectory(
+    config: DenseMapConfig, metadata: dict, evaluation: Evaluation | None, out: Path
+) -> dict:
+    """No keyframes with pictures (a front end alone, or a fused run that never fused): the
+    source's frames along the run's trajectory instead, as ``iloco mesh`` makes it."""
+    from iloco.mapping.from_run import mesh_from_run
+
+    try:
+        made = mesh_from_run(out, config=config)
+    except (ValueError, OSError) as err:
+        return {"dense": {"mesh": None, "why": f"no keyframes with pictures, and {err}"}}
+    path = write_mesh(Path(out) / MESH, made.mesh)
+    report = {
+        "mesh": str(path),
+        "from": "the run's trajectory and its source's frames (no keyframes kept pictures)",
+        "voxel_m": config.voxel_m,
+        **describe(made.mesh, made.dense),
+        "extract_s": made.extract_s,
+        "fused": made.frames,
+        "integrate_ms_median": 1e3 * made.integrate_s / made.frames,
+        "depth_agreement": made.depth_agreement,
+    }
+    if evaluation is not None:
+        report["truth"] = against_truth(made.mesh, made.dense, made.times, metadata, evaluation)
     return {"dense": report}
 
 
