@@ -480,6 +480,12 @@ def run_command(
     mesh: bool = typer.Option(
         False, "--mesh", help="Fuse the keyframes' depth into a 3D mesh: mesh.ply (iloco[dense])."
     ),
+    nerfstudio: Path | None = typer.Option(
+        None, "--nerfstudio", help="Write the keyframes for nerfstudio there (transforms.json)."
+    ),
+    colmap: Path | None = typer.Option(
+        None, "--colmap", help="Write the keyframes as a COLMAP text model there."
+    ),
 ) -> None:
     """Estimate the camera trajectory of a source with one front end, and score it.
 
@@ -537,6 +543,7 @@ def run_command(
             result = run_source(
                 src, mode, out, progress=update, config=slam_config, sinks=sinks,
                 save_map=save_map, load_map=_read_map_or_none(load_map), mesh=mesh,
+                nerfstudio=nerfstudio, colmap=colmap,
             )  # fmt: skip
         except (SourceError, ValueError, MissingPart) as err:
             _fail(str(err))
@@ -565,6 +572,15 @@ def run_command(
     dense = result.summary.get("dense")
     if dense is not None:
         console.print(_dense_line(dense))
+    views = result.summary.get("views")
+    if views is not None:
+        written = [views[k] for k in ("nerfstudio", "colmap") if views.get(k)]
+        if written:
+            console.print(
+                f"{views['views']} {views['from']} for view synthesis: {', '.join(written)}"
+            )
+        else:
+            console.print(f"[yellow]no views written: {views['why']}[/]")
     console.print(f"outputs in {out}/")
     if viewer and "web" in viewer.split(","):
         _keep_web_viewer()

@@ -248,13 +248,16 @@ def run_source(
     save_map: str | Path | None = None,
     load_map=None,
     mesh: bool = False,
+    nerfstudio: str | Path | None = None,
+    colmap: str | Path | None = None,
 ) -> RunResult:
     """Run ``mode``'s front end over every event of ``source``; write the outputs.
 
     ``save_map``: write the session's map there (:mod:`iloco.maps`; the fused mode only);
     ``load_map``: a :class:`~iloco.maps.SavedMap` to find the session in and report its
     poses in (and, with ``save_map``, to extend); ``mesh``: fuse the keyframes' depth into a
-    mesh at the end (``mesh.ply``, :mod:`iloco.mapping`; the fused mode only).
+    mesh at the end (``mesh.ply``, :mod:`iloco.mapping`); ``nerfstudio``, ``colmap``: write the
+    keyframes there for view synthesis (:mod:`iloco.mapping.export`).
 
     ``reference`` overrides the source's own (e.g. a live recording of a simulated session);
     ``config``: the fused mode's :class:`iloco.config.SlamConfig`; ``sinks`` watch every step
@@ -287,6 +290,11 @@ def run_source(
         from iloco.mapping.outputs import dense_outputs
 
         finishers.append(partial(dense_outputs, config.dense, source.metadata))
+    if nerfstudio is not None or colmap is not None:
+        from iloco.mapping.outputs import view_outputs
+
+        paths = (None if p is None else Path(p) for p in (nerfstudio, colmap))
+        finishers.append(partial(view_outputs, *paths))
     return loop.finish(out_dir, source.name, source.metadata, reference, finishers=finishers)
 
 

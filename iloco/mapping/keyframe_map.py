@@ -21,7 +21,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iloco.config import DenseMapConfig
+from iloco.geometry import transform_points
 from iloco.keyframes import GraphMoved, KeyframeStore
+from iloco.mapping.export import View
 from iloco.mapping.tsdf import DenseMap, Mesh
 
 FloatArray = NDArray[np.float64]
@@ -254,3 +256,35 @@ class DenseFollower:
         self._stop.set()
         self._thread.join(timeout=30)
         self._worker.close()
+
+
+def keyframe_views(store: KeyframeStore, T_out_from_world: FloatArray | None = None) -> list[View]:
+    """The keyframes with colour as the view-synthesis exports take them: pictures, optimised
+    pose, and their features (pixels in the kept colour picture, world points; those without
+    depth left out)."""
+    if store.images is not None:
+        store.images.flush()
+    views = []
+    for kf in store:
+        if not kf.has_images:
+            continue
+        try:
+            frame = store.frame(kf.index)
+        except KeyError:
+            continue
+        if frame.colour is None:
+            continue
+        T = store.pose(kf.index)
+        if T_out_from_world is not None:
+            T = T_out_from_world @ T
+        keypoints = points = None
+        if kf.has_features and kf.K is not None:
+            ok = np.all(np.isfinite(kf.points_cam), axis=1)
+            k, c = kf.K, frame.intrinsics  # the working picture's pixels -> the kept picture's
+            uv = kf.keypoints[ok].astype(float)
+            keypoints = np.stack(
+                [(uv[:, 0] - k.cx) / k.fx * c.fx + c.cx, (uv[:, 1] - k.cy) / k.fy * c.fy + c.cy], 1
+            ).astype(np.float32)
+            points = transform_points(T, kf.points_cam[ok])
+        views.append(View(kf.index, frame, T, keypoints, points))
+    return views

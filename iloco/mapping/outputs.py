@@ -87,6 +87,38 @@ def _from_trajectory(
     return {"dense": report}
 
 
+def view_outputs(
+    nerfstudio: Path | None, colmap: Path | None, estimator, evaluation, out: Path
+) -> dict:
+    """``iloco run --nerfstudio DIR --colmap DIR``: the keyframes (their pictures, optimised
+    poses, features) for view synthesis; the source's frames along the trajectory where the
+    run kept no keyframe pictures. ``run.json``'s ``views``."""
+    from iloco.mapping.export import write_colmap, write_nerfstudio
+    from iloco.mapping.keyframe_map import keyframe_views
+
+    store: KeyframeStore | None = getattr(estimator, "keyframes", None)
+    T_map = getattr(estimator, "T_map_from_session", None)
+    views = keyframe_views(store, T_map) if store is not None else []
+    made_from = "keyframes"
+    if not views:
+        from iloco.mapping.from_run import mesh_from_run
+
+        try:
+            views = mesh_from_run(out, keep_views=True).views
+        except (ValueError, OSError) as err:
+            return {"views": {"written": None, "why": str(err)}}
+        made_from = "the source's frames along the run's trajectory"
+    views = [v for v in views if v.frame.colour is not None]
+    if not views:
+        return {"views": {"written": None, "why": "no frame has colour"}}
+    report: dict = {"from": made_from, "views": len(views)}
+    if nerfstudio is not None:
+        report["nerfstudio"] = str(write_nerfstudio(nerfstudio, views))
+    if colmap is not None:
+        report["colmap"] = str(write_colmap(colmap, views))
+    return {"views": report}
+
+
 def describe(mesh: Mesh, dense: DenseMap) -> dict:
     """Size and extent of a mesh and the memory its volume holds."""
     lo, hi = mesh.extent()

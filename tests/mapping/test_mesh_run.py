@@ -37,7 +37,8 @@ def meshed(simulated, tmp_path_factory):
     out = tmp_path_factory.mktemp("meshed")
     # With the viewer saving its recording: the live mesh is in it.
     viewer = [] if importlib.util.find_spec("rerun") is None else ["--viewer", f"rrd:{out}/run.rrd"]
-    args = ["run", str(session), "--out", str(out / "run"), "--mesh", *viewer]
+    views = ["--nerfstudio", str(out / "kf-ns"), "--colmap", str(out / "kf-colmap")]
+    args = ["run", str(session), "--out", str(out / "run"), "--mesh", *viewer, *views]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     return out, result.output
@@ -175,6 +176,34 @@ def test_the_run_exports_reproject_a_frame_into_the_next_within_2_px(meshed) -> 
     diff = np.abs(img_a[pa[:, 1], pa[:, 0]] - img_b[pb[:, 1], pb[:, 0]]).mean()
     shuffled = np.abs(img_a[pa[:, 1], pa[:, 0]] - img_b[pb[::-1, 1], pb[::-1, 0]]).mean()
     assert diff < 0.6 * shuffled
+
+
+def test_run_writes_its_keyframes_with_their_features_for_view_synthesis(meshed) -> None:
+    """``iloco run --nerfstudio --colmap``: the keyframes' pictures and optimised poses, and in
+    COLMAP their features as points whose projections are their keypoints (the working
+    picture's pixels carried into the kept picture's)."""
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap reads the COLMAP model back")
+    from iloco.geometry import transform_points
+
+    out, output = meshed
+    assert "keyframes for view synthesis" in output
+    views = json.loads((out / "run" / "run.json").read_text())["views"]
+    frames = json.loads((out / "kf-ns" / "transforms.json").read_text())["frames"]
+    assert views["from"] == "keyframes" and len(frames) == views["views"] >= 3
+    rec = pycolmap.Reconstruction(str(out / "kf-colmap" / "sparse" / "0"))
+    assert len(rec.images) == views["views"]
+    worst, seen = 0.0, 0
+    for image in rec.images.values():
+        pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+        T = np.vstack([pose.matrix(), [0, 0, 0, 1]])
+        camera = rec.cameras[image.camera_id]
+        for p2d in image.points2D:
+            if not p2d.has_point3D():
+                continue
+            xyz = rec.points3D[p2d.point3D_id].xyz
+            uv = camera.img_from_cam(transform_points(T, xyz[None]))[0]
+            worst, seen = max(worst, float(np.abs(uv - p2d.xy).max())), seen + 1
+    assert seen > 100 and worst < 0.01
 
 
 def test_iloco_mesh_refuses_a_folder_that_is_not_a_run(tmp_path) -> None:
