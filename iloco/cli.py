@@ -208,13 +208,14 @@ def _load_slam_config(path: Path | None):
     """The Slam configuration with the YAML overlay at ``path`` (defaults without one)."""
     if path is None:
         return None
+    import yaml
     from pydantic import ValidationError
 
     from iloco.config import load_config
 
     try:
         return load_config(path)
-    except (OSError, ValueError, ValidationError) as err:
+    except (OSError, ValueError, ValidationError, yaml.YAMLError) as err:
         _fail(f"{path}: {err}")
 
 
@@ -515,7 +516,7 @@ def run_command(
     mode = mode or slam_config.mode
     if mode not in FRONT_ENDS:
         _fail(f"--mode must be one of {', '.join(FRONT_ENDS)}, not {mode!r}")
-    _require_dense(mesh)
+    _require_dense(mesh or nerfstudio is not None or colmap is not None)
     make_sinks = _sink_factory(viewer, publish, output_host, mesh)
     options = _loader_options(option)
     if slam_config.source.spec == source:  # the same source again: its options, then ours
@@ -602,9 +603,11 @@ def _dense_line(dense: dict) -> str:
     """One line on the mesh a run made (or why it made none)."""
     if dense.get("mesh") is None:
         return f"[yellow]no mesh: {dense['why']}[/]"
+    per = dense.get("integrate_ms_median", dense.get("integrate_ms_mean"))
+    what = "keyframes" if "from" not in dense else "frames"
     line = (
-        f"mesh: {dense['triangles']:,} triangles from {dense['fused']} keyframes at "
-        f"{100 * dense['voxel_m']:.0f} cm voxels, {dense['integrate_ms_median']:.0f} ms a keyframe"
+        f"mesh: {dense['triangles']:,} triangles from {dense['fused']} {what} at "
+        f"{100 * dense['voxel_m']:.0f} cm voxels, {per:.0f} ms a {what[:-1]}"
     )
     agree = dense.get("depth_agreement", {}).get("median_m")
     if agree is not None:
@@ -1169,7 +1172,6 @@ def mesh_command(
     - `iloco mesh runs/stray --trajectory runs/stray/reference.tum --out arkit.ply`
     - `iloco mesh runs/room --voxel 0.01 --decimate 200000 --nerfstudio ns/ --colmap colmap/`
     """
-    from iloco.config import load_config
     from iloco.mapping.export import (
         MESH_FORMATS,
         decimated,
@@ -1188,7 +1190,7 @@ def mesh_command(
     files = RunFiles(run_dir)
     if not files.config.is_file():
         _fail(f"{run_dir}: no config.yaml: not a run folder of iloco run")
-    config = load_config(files.config).dense
+    config = _load_slam_config(files.config).dense
     if voxel is not None:
         if voxel <= 0:
             _fail(f"--voxel must be positive, not {voxel}")
@@ -1201,7 +1203,10 @@ def mesh_command(
     except (MissingPart, SourceError, ValueError, OSError) as err:
         _fail(str(err))
     mesh = decimated(made.mesh, decimate) if decimate else made.mesh
-    write_mesh(out, mesh)
+    try:
+        write_mesh(out, mesh)
+    except (ValueError, OSError) as err:
+        _fail(str(err))
     console.print(
         f"{made.frames} frames fused at {100 * config.voxel_m:g} cm voxels "
         f"({1e3 * made.integrate_s / made.frames:.0f} ms a frame), {len(mesh):,} triangles "

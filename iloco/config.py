@@ -267,8 +267,10 @@ class DenseMapConfig(_Model):
     #: The lowest LiDAR confidence fused: 1 keeps the doubtful pixels (the floor seen at a
     #: slant), which the averaging copes with; 2 keeps only the good ones.
     min_confidence: int = Field(1, ge=0, le=2)
-    #: Observations a voxel needs to be surface in the mesh.
-    min_weight: float = Field(1.0, ge=0)
+    #: Observations (keyframes) a voxel needs to be surface in the mesh: 2 keeps out what
+    #: one view alone saw at a grazing angle or through a doorway; a session of one
+    #: keyframe then has no mesh (1 keeps everything).
+    min_weight: float = Field(2.0, ge=0)
     #: Voxels per block edge (the engine allocates blocks where depth lands).
     block_resolution: int = Field(8, ge=2)
     #: Fuse colour where the frames have it.

@@ -273,6 +273,7 @@ class BackEndWorker:
         apply: Apply = "deterministic",
         delay: int = 2,
         deadline_s: float = 1.0,
+        replay: bool = True,
     ) -> None:
         if delay < 0:
             raise ValueError("delay must be >= 0")
@@ -282,6 +283,11 @@ class BackEndWorker:
         self.deadline_s = deadline_s
         self.stats = WorkerStats(executor, apply)
         self._make_tenant = make_tenant
+        #: Keep every request to replay on a new tenant when the worker dies (False: a
+        #: tenant whose requests are large or pile up; its death ends it, ``dead``).
+        self.replay = replay
+        self.dead = False
+        self._count = 0
         self._log: list[Request] = []  # every request, to replay on a new tenant
         self._asked: deque[Request] = deque()  # tagged requests without a result yet
         self._asked_at: dict[int, float] = {}  # request number -> when
@@ -335,12 +341,16 @@ class BackEndWorker:
     def _send(self, req: Request) -> None:
         if self._closed:
             raise RuntimeError(f"worker {self.name} is closed")
+        if self.dead:
+            raise WorkerError(f"worker {self.name} died: {self.stats.failures[-1]}")
         if not self._started:
             self._start()
         if self._released:
             self._rebuild_inline()
-        req = Request(req.method, req.args, req.tag, len(self._log))
-        self._log.append(req)
+        req = Request(req.method, req.args, req.tag, self._count)
+        self._count += 1
+        if self.replay:
+            self._log.append(req)
         self.stats.requests += 1
         if req.tag is not None:
             self._asked.append(req)
@@ -454,6 +464,14 @@ class BackEndWorker:
     def _fail_over(self, why: str) -> None:
         """The worker is gone: its tenant again on this thread, fed every request, and the
         results it had not handed back recomputed."""
+        if not self.replay:
+            msg = f"worker {self.name}: {why}; what it held is lost"
+            log.error(msg)
+            self.stats.failures.append(msg)
+            self._stop_worker(terminate=True)
+            self._asked.clear()
+            self.dead = True
+            return
         msg = f"worker {self.name}: {why}; its work goes on inline on the tracking thread"
         log.error(msg)
         self.stats.failures.append(msg)

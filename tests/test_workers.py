@@ -123,6 +123,24 @@ def test_a_killed_worker_process_loses_nothing():
     assert len(worker.stats.failures) == 1 and "ended" in worker.stats.failures[0]
 
 
+def test_a_worker_without_replay_keeps_no_log_and_its_death_ends_it():
+    """``replay=False`` (the live dense map: large requests, best effort): no request is
+    kept, a killed process is not rebuilt on the caller's thread, and a later request says
+    that it died."""
+    worker = BackEndWorker("acc", Accumulator, executor="process", apply="asap", replay=False)
+    try:
+        worker.call("add", 1.0)
+        worker.ask(0, "total", 0.0)
+        assert [r.value[0] for r in worker.drain()] == [1.0] and worker._log == []
+        os.kill(worker._process.proc.pid, signal.SIGKILL)
+        worker.ask(1, "total", 0.0)
+        assert worker.drain() == [] and worker.dead and worker._tenant is None
+        with pytest.raises(WorkerError, match="died"):
+            worker.call("add", 2.0)
+    finally:
+        worker.close()
+
+
 def test_closing_stops_the_process():
     worker = BackEndWorker("acc", Accumulator, executor="process")
     worker.call("add", 1.0)

@@ -7,9 +7,13 @@ Keyframes for view synthesis: a nerfstudio ``transforms.json`` and a COLMAP text
 from the keyframes' pictures and our poses.
 
 Conventions (the usual source of silent mistakes): our poses are camera-to-world with OpenCV
-camera axes (x right, y down, z forward). nerfstudio wants camera-to-world with OpenGL axes
-(x right, y up, z back), so its matrix is ours times diag(1, -1, -1, 1). COLMAP wants
-world-to-camera, OpenCV axes, as a quaternion (w, x, y, z) and a translation.
+camera axes (x right, y down, z forward), and our pixel coordinates put the first pixel's
+centre at (0, 0), as OpenCV does; COLMAP and nerfstudio put it at (0.5, 0.5), so their
+principal points (and COLMAP's keypoints) are ours plus half a pixel (:data:`PIXEL_CENTRE`).
+nerfstudio wants camera-to-world with OpenGL axes (x right, y up, z back), so its matrix is
+ours times diag(1, -1, -1, 1). COLMAP wants world-to-camera, OpenCV axes, as a quaternion
+(w, x, y, z) and a translation. GLB keeps the run's world axes (a gravity-aligned world is
+z-up; glTF viewers take y as up, so a room may lie on its side there).
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ from iloco.types import RgbdFrame
 FloatArray = NDArray[np.float64]
 
 MESH_FORMATS = ("ply", "obj", "glb")
+#: Our pixel coordinates to COLMAP's and nerfstudio's (the first pixel's centre at 0.5).
+PIXEL_CENTRE = 0.5
 #: OpenCV camera axes to OpenGL's (nerfstudio, Blender): y and z flipped.
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -65,6 +71,8 @@ def write_mesh(path: str | Path, mesh: Mesh) -> Path:
     writers = {"ply": write_ply, "obj": write_obj, "glb": write_glb}
     if kind not in writers:
         raise ValueError(f"{path.name}: a mesh is written as {', '.join(MESH_FORMATS)}")
+    if not len(mesh):
+        raise ValueError(f"{path.name}: the mesh is empty (no surface was seen twice)")
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + ".partial")
     writers[kind](partial, mesh)
@@ -224,7 +232,8 @@ def write_nerfstudio(folder: str | Path, views: Sequence[View]) -> Path:
         entry = {
             "file_path": f"images/{v.name}",
             "transform_matrix": (np.asarray(v.T_world_from_cam) @ CV_TO_GL).tolist(),
-            "fl_x": K.fx, "fl_y": K.fy, "cx": K.cx, "cy": K.cy, "w": K.width, "h": K.height,
+            "fl_x": K.fx, "fl_y": K.fy, "cx": K.cx + PIXEL_CENTRE, "cy": K.cy + PIXEL_CENTRE,
+            "w": K.width, "h": K.height,
         }  # fmt: skip
         if v.frame.depth is not None:
             entry["depth_file_path"] = f"depth/{v.name}"
@@ -253,7 +262,8 @@ def write_colmap(
     next_point = 1
     for i, v in enumerate(views, start=1):
         K = v.frame.intrinsics
-        params = f"{K.fx:.6f} {K.fy:.6f} {K.cx:.6f} {K.cy:.6f}"
+        cx, cy = K.cx + PIXEL_CENTRE, K.cy + PIXEL_CENTRE
+        params = f"{K.fx:.6f} {K.fy:.6f} {cx:.6f} {cy:.6f}"
         cameras.append(f"{i} PINHOLE {K.width} {K.height} {params}")
         T_cw = np.linalg.inv(np.asarray(v.T_world_from_cam, dtype=float))
         x, y, z, w = Rotation.from_matrix(T_cw[:3, :3]).as_quat()
@@ -265,7 +275,8 @@ def write_colmap(
         if v.keypoints is not None and v.points_world is not None:
             colour = v.frame.colour
             for j, (uv, X) in enumerate(zip(v.keypoints, v.points_world, strict=True)):
-                observations.append(f"{uv[0]:.3f} {uv[1]:.3f} {next_point}")
+                x, y = uv[0] + PIXEL_CENTRE, uv[1] + PIXEL_CENTRE
+                observations.append(f"{x:.3f} {y:.3f} {next_point}")
                 u = int(np.clip(round(float(uv[0])), 0, K.width - 1))
                 r = int(np.clip(round(float(uv[1])), 0, K.height - 1))
                 rgb = colour[r, u] if colour is not None else (128, 128, 128)

@@ -59,6 +59,21 @@ def _time_offset(files: RunFiles) -> float:
     return float(fused.get("time_offset_applied_s") or 0.0)
 
 
+def _source(files: RunFiles, spec: str, options: dict):
+    """The run's source as its config names it; a live session's folder, whose config names
+    the phone, has the recording beside it (``session.mcap``)."""
+    from iloco.sources import SourceError
+    from iloco.sources.registry import open_source
+
+    try:
+        return open_source(spec, **options)
+    except SourceError:
+        recording = files.folder / "session.mcap"
+        if recording.is_file():
+            return open_source(str(recording))
+        raise
+
+
 def _nearest(trajectory: Trajectory, t: float, max_diff: float) -> int | None:
     i = int(np.searchsorted(trajectory.timestamps, t))
     best = min(
@@ -85,11 +100,12 @@ def mesh_from_run(
     every_deg: float = 10.0,
     keep_views: bool = False,
     max_diff_s: float = 0.02,
+    time_offset_s: float | None = None,
 ) -> RunMesh:
     """Fuse the run's source's frames, posed by ``trajectory`` (a TUM file; the run's own
-    ``trajectory.tum`` by default). ``keep_views``: keep the fused frames for the exports."""
-    from iloco.sources.registry import open_source
-
+    ``trajectory.tum`` by default). ``keep_views``: keep the fused frames for the exports;
+    ``time_offset_s``: the camera-IMU offset the run applied (default: its ``run.json``'s;
+    a run still finishing passes its own, its ``run.json`` is not written yet)."""
     files = RunFiles(Path(run_dir))
     if not files.config.is_file():
         raise ValueError(f"{run_dir}: no {files.config.name}: not a run folder of iloco run")
@@ -100,8 +116,8 @@ def mesh_from_run(
     config = config or run_config.dense
     own = read_tum(files.trajectory)
     poses = own if trajectory is None else read_tum(trajectory)
-    offset = _time_offset(files)
-    source = open_source(spec, **run_config.source.options)
+    offset = _time_offset(files) if time_offset_s is None else float(time_offset_s)
+    source = _source(files, spec, run_config.source.options)
     dense = DenseMap(config)
     views: list[View] = []
     times: dict[int, float] = {}

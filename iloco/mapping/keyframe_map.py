@@ -11,6 +11,7 @@ it (Open3D holds the GIL while it works).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from iloco.config import DenseMapConfig
 from iloco.geometry import transform_points
 from iloco.keyframes import GraphMoved, KeyframeStore
 from iloco.mapping.export import View
-from iloco.mapping.tsdf import DenseMap, Mesh
+from iloco.mapping.tsdf import DenseMap, Mesh, max_shift
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger("iloco.mapping")
@@ -100,10 +101,12 @@ class DenseTenant:
     fuses and meshes, so on a thread it would take turns with tracking). Frames come as the
     paths of the keyframe store's picture files, so requests stay small."""
 
-    def __init__(self, config: dict, background: bool = False) -> None:
-        if background:  # a process of its own: best effort, never ahead of tracking
-            import os
+    def __init__(self, config: dict, parent_pid: int | None = None) -> None:
+        import os
 
+        if parent_pid is not None and os.getpid() != parent_pid:
+            # A process of its own: best effort, never ahead of tracking (never the caller's
+            # process: a tenant built there must not renice the SLAM).
             os.environ["OMP_NUM_THREADS"] = "1"  # before Open3D loads: one core, not all
             os.nice(10)
         self.dense = DenseMap(DenseMapConfig(**config))
@@ -168,8 +171,9 @@ class DenseFollower:
         self.mesh: Mesh | None = None
         self._worker = BackEndWorker(
             "dense",
-            partial(DenseTenant, self.config.model_dump(), self.config.live_executor == "process"),
+            partial(DenseTenant, self.config.model_dump(), os.getpid()),
             executor=self.config.live_executor, apply="asap",
+            replay=False,  # a dead worker ends the live map, never reruns it on this thread
         )  # fmt: skip
         self._asked = 0
         self._next = 0  # the next keyframe index to look at
@@ -195,6 +199,8 @@ class DenseFollower:
         in the meshes that have come (all outstanding with ``wait``); whether a new mesh
         came."""
         with self._lock:
+            if self._worker.dead:  # its death was logged: the live map stops there
+                return False
             sent = False
             if self._moved.is_set():
                 self._moved.clear()
@@ -232,9 +238,7 @@ class DenseFollower:
 
     def _refuse_if_moved(self) -> bool:
         poses = {key: self.store.pose(key) for key in self.poses}
-        probe = DenseMap(self.config)
-        probe.poses = self.poses
-        if probe.max_shift(poses) <= self.refuse_above_m:
+        if max_shift(self.poses, poses) <= self.refuse_above_m:
             return False
         self._worker.call("refuse", poses)
         self.poses = poses
@@ -247,8 +251,9 @@ class DenseFollower:
             self.store.images.flush()
         self._moved.set()
         with self._lock:
-            self._asked += 1
-            self._worker.ask(self._asked, "mesh")
+            if not self._worker.dead:
+                self._asked += 1
+                self._worker.ask(self._asked, "mesh")
         self.step(wait=True)
         return self.mesh if self.mesh is not None else DenseMap(self.config).mesh()
 

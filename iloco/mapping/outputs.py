@@ -4,6 +4,7 @@ accuracy against the true surfaces)."""
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from iloco.mapping.tsdf import DenseMap, Mesh
 from iloco.run_files import MESH
 
 FloatArray = NDArray[np.float64]
+log = logging.getLogger("iloco.mapping")
 #: Keyframes the depth agreement is measured over (spread over the session).
 AGREEMENT_VIEWS = 40
 
@@ -28,14 +30,38 @@ def dense_outputs(
     config: DenseMapConfig, metadata: dict, estimator, evaluation: Evaluation | None, out: Path
 ) -> dict:
     """Fuse the session's keyframes at their final poses, write ``mesh.ply``, and say how
-    good it is (``run.json``'s ``dense``)."""
+    good it is (``run.json``'s ``dense``). A failure here costs the mesh, never the run's
+    other outputs: it is said in ``run.json`` and logged."""
+    try:
+        return _dense_outputs(config, metadata, estimator, evaluation, out)
+    except Exception as err:  # noqa: BLE001 - the run's outputs come first
+        log.exception("the dense map failed")
+        return {"dense": {"mesh": None, "why": f"it failed: {err}"}}
+
+
+def _applied_offset(estimator) -> float | None:
+    """The camera-IMU offset the estimator applied (None: it estimates none)."""
+    try:
+        fused = (estimator.report() or {}).get("fused") or {}
+    except Exception:  # noqa: BLE001 - a front end without a report
+        return None
+    offset = fused.get("time_offset_applied_s")
+    return None if offset is None else float(offset)
+
+
+def _dense_outputs(
+    config: DenseMapConfig, metadata: dict, estimator, evaluation: Evaluation | None, out: Path
+) -> dict:
     store: KeyframeStore | None = getattr(estimator, "keyframes", None)
+    offset = _applied_offset(estimator) or 0.0
     if store is None or not any(kf.has_images for kf in store):
-        return _from_trajectory(config, metadata, evaluation, out)
+        return _from_trajectory(config, metadata, evaluation, out, offset)
     T_map = getattr(estimator, "T_map_from_session", None)
     dense, cost = fuse_keyframes(store, config, T_out_from_world=T_map)
     if not len(dense):
-        return _from_trajectory(config, metadata, evaluation, out)
+        return _from_trajectory(config, metadata, evaluation, out, offset)
+    if not len(dense.mesh()):
+        return {"dense": {"mesh": None, "why": "no surface was seen by two keyframes"}}
     start = time.perf_counter()
     mesh = dense.mesh()
     extract_s = time.perf_counter() - start
@@ -61,14 +87,18 @@ def dense_outputs(
 
 
 def _from_trajectory(
-    config: DenseMapConfig, metadata: dict, evaluation: Evaluation | None, out: Path
+    config: DenseMapConfig,
+    metadata: dict,
+    evaluation: Evaluation | None,
+    out: Path,
+    offset: float = 0.0,
 ) -> dict:
     """No keyframes with pictures (a front end alone, or a fused run that never fused): the
     source's frames along the run's trajectory instead, as ``iloco mesh`` makes it."""
     from iloco.mapping.from_run import mesh_from_run
 
     try:
-        made = mesh_from_run(out, config=config)
+        made = mesh_from_run(out, config=config, time_offset_s=offset)
     except (ValueError, OSError) as err:
         return {"dense": {"mesh": None, "why": f"no keyframes with pictures, and {err}"}}
     path = write_mesh(Path(out) / MESH, made.mesh)
@@ -79,7 +109,7 @@ def _from_trajectory(
         **describe(made.mesh, made.dense),
         "extract_s": made.extract_s,
         "fused": made.frames,
-        "integrate_ms_median": 1e3 * made.integrate_s / made.frames,
+        "integrate_ms_mean": 1e3 * made.integrate_s / made.frames,
         "depth_agreement": made.depth_agreement,
     }
     if evaluation is not None:
@@ -104,8 +134,9 @@ def view_outputs(
         from iloco.mapping.from_run import mesh_from_run
 
         try:
-            views = mesh_from_run(out, keep_views=True).views
-        except (ValueError, OSError) as err:
+            offset = _applied_offset(estimator)
+            views = mesh_from_run(out, keep_views=True, time_offset_s=offset).views
+        except Exception as err:  # noqa: BLE001 - the run's outputs come first
             return {"views": {"written": None, "why": str(err)}}
         made_from = "the source's frames along the run's trajectory"
     views = [v for v in views if v.frame.colour is not None]
@@ -156,8 +187,10 @@ def against_truth(
         return {"why": "the true surfaces are known on the simulator only"}
     aligned = mesh.transformed(evaluation.alignment.matrix)
     ref = evaluation.reference
-    at = np.searchsorted(ref.timestamps, [times[key] for key in dense.poses])
-    at = np.clip(at, 0, len(ref) - 1)
+    wanted = np.array([times[key] for key in dense.poses])
+    after = np.clip(np.searchsorted(ref.timestamps, wanted), 1, len(ref) - 1)
+    nearer_before = wanted - ref.timestamps[after - 1] < ref.timestamps[after] - wanted
+    at = np.where(nearer_before, after - 1, after) if len(ref) > 1 else np.zeros(len(wanted), int)
     seen = truth.visible_surface(ref.poses[at], max_depth_m=dense.config.max_depth_m)
     return {
         "accuracy": accuracy(aligned, truth.surface_distance),

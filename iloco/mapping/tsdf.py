@@ -100,6 +100,29 @@ def fusable_depth(frame: RgbdFrame, config: DenseMapConfig) -> NDArray[np.float3
     return np.where(keep, d, 0.0).astype(np.float32)
 
 
+def _threshold(config: DenseMapConfig) -> float:
+    """The engine keeps voxels whose weight is above its threshold: ``min_weight``
+    observations (whole numbers) are kept with half an observation below it."""
+    return max(0.0, config.min_weight - 0.5)
+
+
+def max_shift(old: dict[int, FloatArray], new: dict[int, FloatArray]) -> float:
+    """The largest move (m) of a camera, or of a point 2 m in front of it (so that a turn
+    counts as well), between the poses ``old`` and ``new`` of the keys both hold."""
+    worst = 0.0
+    ahead = np.array([0.0, 0.0, 2.0, 1.0])
+    for key, T_old in old.items():
+        T_new = new.get(key)
+        if T_new is None:
+            continue
+        worst = max(
+            worst,
+            float(np.linalg.norm(T_new[:3, 3] - T_old[:3, 3])),
+            float(np.linalg.norm((T_new @ ahead - T_old @ ahead)[:3])),
+        )
+    return worst
+
+
 def _o3d():
     return require("dense", "the dense map")
 
@@ -140,7 +163,10 @@ class TsdfVolume:
         """Fuse one frame's depth (and colour) seen from ``T_world_from_cam``."""
         c = self.config
         o3d = self._o3d
-        depth = o3d.t.geometry.Image(self._tensor(fusable_depth(frame, c)))
+        usable = fusable_depth(frame, c)
+        if not usable.any():  # nothing to fuse (the engine would raise on it)
+            return
+        depth = o3d.t.geometry.Image(self._tensor(usable))
         K_depth = self._intrinsic(frame.depth_intrinsics)
         extrinsic = self._o3d.core.Tensor(np.linalg.inv(np.asarray(T_world_from_cam, float)))
         trunc = c.truncation_voxels  # the engine takes it in voxels
@@ -177,7 +203,7 @@ class TsdfVolume:
         """The surface (marching cubes over the voxels seen ``min_weight`` times)."""
         if self.frames == 0:
             return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-        m = self._grid.extract_triangle_mesh(weight_threshold=self.config.min_weight)
+        m = self._grid.extract_triangle_mesh(weight_threshold=_threshold(self.config))
         vertices = m.vertex.positions.numpy().astype(float)
         triangles = m.triangle.indices.numpy().astype(np.int64)
         colours = None
@@ -190,7 +216,7 @@ class TsdfVolume:
         """The surface as points (cheaper than a mesh: what a live view shows)."""
         if self.frames == 0:
             return np.zeros((0, 3)), None
-        pcd = self._grid.extract_point_cloud(weight_threshold=self.config.min_weight)
+        pcd = self._grid.extract_point_cloud(weight_threshold=_threshold(self.config))
         xyz = pcd.point.positions.numpy().astype(float)
         colours = None
         if "colors" in pcd.point and self.config.colour:
@@ -223,20 +249,9 @@ class DenseMap:
         self.poses[key] = T
 
     def max_shift(self, poses: dict[int, FloatArray]) -> float:
-        """The largest move (m) of a fused frame's camera, or of a point 2 m in front of it (so
-        that a turn counts as well), between the poses it was fused with and ``poses``."""
-        worst = 0.0
-        ahead = np.array([0.0, 0.0, 2.0, 1.0])
-        for key, T_old in self.poses.items():
-            T_new = poses.get(key)
-            if T_new is None:
-                continue
-            worst = max(
-                worst,
-                float(np.linalg.norm(T_new[:3, 3] - T_old[:3, 3])),
-                float(np.linalg.norm((T_new @ ahead - T_old @ ahead)[:3])),
-            )
-        return worst
+        """The largest move of a fused frame between its pose as fused and ``poses``
+        (:func:`max_shift`)."""
+        return max_shift(self.poses, poses)
 
     def refuse(self, poses: dict[int, FloatArray], frame_of: Callable[[int], RgbdFrame]) -> None:
         """Build the volume again from every fused frame (``frame_of(key)`` reads it again),

@@ -148,6 +148,8 @@ class Slam:
         #: into the map's frame.
         self.saved_map = None
         self.map_reloc = None
+        self._map_lookup = None  # the live map lookup's thread
+        self._map_seen = False
         self.T_map_from_session: FloatArray | None = None
         self._found_in_warmup = False
         self._announce_map = False
@@ -263,13 +265,27 @@ class Slam:
         cfg = self.config
         self.saved_map = saved
         self.map_reloc = MapRelocaliser(saved, cfg.loops, cfg.vo, cfg.icp.icp)
+        if applied(cfg.workers, self.metadata) == "asap":
+            # Live: a lookup (0.2-0.3 s) on a thread beside tracking, the latest keyframe only.
+            from iloco.publish.common import LatestWorker
+
+            self._map_lookup = LatestWorker("iloco-map-lookup")
 
     def _look_in_map(self, est: PoseEstimate | None) -> bool:
-        """A front-end keyframe looked up in the saved map: whether it found the session."""
+        """A front-end keyframe looked up in the saved map: whether the session is found now
+        (offline at that keyframe, so that a run repeats; live, at the frame after the
+        lookup's thread found it: the transform found holds for any frame of the session)."""
         reloc = self.map_reloc
-        if reloc is None or reloc.found or est is None or est.snapshot is None:
+        if reloc is None or self._map_seen or est is None:
             return False
-        return reloc.snapshot(est.snapshot)
+        if self._map_lookup is None:
+            found = est.snapshot is not None and reloc.snapshot(est.snapshot)
+        else:
+            if est.snapshot is not None and not reloc.found:
+                self._map_lookup.submit("map", partial(reloc.snapshot, est.snapshot))
+            found = reloc.found
+        self._map_seen = found
+        return found
 
     def _map_found(self, est: PoseEstimate, out: PoseEstimate) -> None:
         """Found in the map at this frame: what moves the poses emitted now into it."""
@@ -628,6 +644,8 @@ class Slam:
         self.graph.close()
         if self.loops is not None:
             self.loops.close()
+        if self._map_lookup is not None:
+            self._map_lookup.close()
         self.keyframes.close()
         front_close = getattr(self._front, "close", None)
         if front_close is not None:

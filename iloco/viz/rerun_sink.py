@@ -495,8 +495,10 @@ class RerunSink:
             if self.worker is not None:
                 self.worker.close()
             if self._follower is not None:  # the map at the final poses, then stop it
-                final = self._follower.final()
-                self._follower.close()
+                try:
+                    final = self._follower.final()
+                finally:
+                    self._follower.close()
                 self._log_mesh(final)
             rec.set_time(TIMELINE, duration=self._t)
             self._flush_imu()

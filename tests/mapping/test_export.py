@@ -14,6 +14,7 @@ from iloco.config import DenseMapConfig
 from iloco.geometry import invert_pose, transform_points
 from iloco.mapping.export import (
     CV_TO_GL,
+    PIXEL_CENTRE,
     View,
     write_colmap,
     write_mesh,
@@ -116,6 +117,16 @@ def test_each_mesh_format_reads_back_in_open3d(tmp_path, mesh, suffix) -> None:
     assert np.abs(colours - mesh.colours[which]).max() <= 1.0
 
 
+def test_an_empty_mesh_is_refused_not_written_as_an_invalid_file(tmp_path) -> None:
+    from iloco.mapping.tsdf import Mesh
+
+    empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    for suffix in ("ply", "obj", "glb"):
+        with pytest.raises(ValueError, match="empty"):
+            write_mesh(tmp_path / f"none.{suffix}", empty)
+        assert not (tmp_path / f"none.{suffix}").exists()
+
+
 def test_the_point_cloud_reads_back_and_a_bad_suffix_is_refused(tmp_path, mesh) -> None:
     import open3d as o3d
 
@@ -164,7 +175,8 @@ def test_nerfstudio_transforms_follow_its_schema_and_reproject_within_2_px(tmp_p
     ours = _ours(points, views[1])
     inside = (ours[:, 0] >= 0) & (ours[:, 0] < 320) & (ours[:, 1] >= 0) & (ours[:, 1] < 180)
     assert inside.sum() > 100  # covisible
-    assert np.abs(theirs[inside] - ours[inside]).max() < 2.0
+    # Within 2 px, and exactly half a pixel off: their first pixel's centre is at 0.5.
+    assert np.abs(theirs[inside] - ours[inside] - PIXEL_CENTRE).max() < 0.05
 
 
 def test_the_colmap_model_reads_back_in_pycolmap_and_reprojects_within_2_px(tmp_path, views, mesh):
@@ -185,7 +197,8 @@ def test_the_colmap_model_reads_back_in_pycolmap_and_reprojects_within_2_px(tmp_
     ours = _ours(points, views[1])
     inside = (ours[:, 0] >= 0) & (ours[:, 0] < 320) & (ours[:, 1] >= 0) & (ours[:, 1] < 180)
     assert inside.sum() > 100
-    assert np.abs(theirs[inside] - ours[inside]).max() < 2.0
+    # Within 2 px, and exactly half a pixel off: their first pixel's centre is at 0.5.
+    assert np.abs(theirs[inside] - ours[inside] - PIXEL_CENTRE).max() < 0.05
     # A feature's 3D point, seen by its own keyframe, projects onto its keypoint.
     point = next(p for p in rec.points3D.values() if p.track.length() == 1)
     element = point.track.elements[0]

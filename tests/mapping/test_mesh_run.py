@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 
 import numpy as np
 import pytest
@@ -167,7 +168,7 @@ def test_the_run_exports_reproject_a_frame_into_the_next_within_2_px(meshed) -> 
         (ns_px[:, 0] >= 0) & (ns_px[:, 0] < b["w"]) & (ns_px[:, 1] >= 0) & (ns_px[:, 1] < b["h"])
     )
     assert inside.sum() > 50
-    assert np.abs(col_px[inside] - ns_px[inside]).max() < 2.0
+    assert np.abs(col_px[inside] - ns_px[inside]).max() < 0.05  # the same camera in both
     # And the colour there is the same surface's: the two pictures agree where it lands.
     img_a = cv2.imread(str(ns / a["file_path"])).astype(float)
     img_b = cv2.imread(str(ns / b["file_path"])).astype(float)
@@ -235,6 +236,7 @@ def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path,
     store = KeyframeStore(pose_of, KeyframeImages(tmp_path / "pictures"))
     config = DenseMapConfig(voxel_m=0.03, colour=False, update_period_s=60, live_executor=executor)
     updates: list[int] = []
+    niceness = os.nice(0)
     follower = DenseFollower(store, config, on_update=lambda mesh, cost: updates.append(len(mesh)))
     try:
         for i in range(3):
@@ -255,6 +257,7 @@ def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path,
         assert np.median(after.vertices[:, 2]) == pytest.approx(1.3, abs=0.01)
         # Not following the loop: the keyframes at their poses as made (the doubled walls).
         online, _ = fuse_keyframes(store, DenseMapConfig(voxel_m=0.03, colour=False), online=True)
+        assert os.nice(0) == niceness  # only the worker's own process is niced
         assert np.median(online.mesh().vertices[:, 2]) == pytest.approx(1.5, abs=0.01)
     finally:
         follower.close()

@@ -61,6 +61,20 @@ def test_the_depth_fused_drops_nan_far_near_and_doubtful_pixels() -> None:
     assert strict[1, 1] == 0.0
 
 
+def test_a_frame_with_no_usable_depth_adds_nothing_and_one_view_alone_is_not_surface() -> None:
+    nothing = _wall_frame(9.0)  # all beyond the 4 m range
+    dense = DenseMap(DenseMapConfig(voxel_m=0.03))
+    dense.add(0, nothing, _pose())
+    assert len(dense.mesh()) == 0
+    dense.add(1, _wall_frame(1.5), _pose())
+    assert len(dense.mesh()) == 0  # seen once: min_weight 2 keeps it out
+    dense.add(2, _wall_frame(1.5), _pose())
+    assert len(dense.mesh()) > 100
+    once = DenseMap(DenseMapConfig(voxel_m=0.03, min_weight=1))
+    once.add(0, _wall_frame(1.5), _pose())
+    assert len(once.mesh()) > 100
+
+
 def test_refusing_with_moved_poses_moves_the_surface_and_max_shift_sees_it() -> None:
     frames = {i: _wall_frame(1.5) for i in range(2)}
     dense = DenseMap(DenseMapConfig(voxel_m=0.03))
