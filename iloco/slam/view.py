@@ -13,6 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from iloco.backend.pose_graph import PoseGraph
+from iloco.config import SlamConfig
 from iloco.estimator import FrontEndView
 from iloco.geometry import invert_pose, transform_points
 from iloco.keyframes import KeyframeStore
@@ -28,6 +29,7 @@ class _Fused(Protocol):
     graph: PoseGraph
     T_dev_from_cam: FloatArray
     keyframes: KeyframeStore
+    config: SlamConfig
 
 
 class SlamReadModel:
@@ -67,6 +69,14 @@ class SlamReadModel:
     def keyframe_store(self) -> KeyframeStore:
         """The session's keyframes (what the live dense map fuses, on its own thread)."""
         return self._slam.keyframes
+
+    def follow_dense_map(self, on_update):
+        """Start the live dense map of the session's keyframes, at the run's live settings
+        (:class:`iloco.mapping.keyframe_map.DenseFollower`: ``on_update(mesh, cost)`` from
+        its thread; the caller closes it)."""
+        from iloco.mapping.keyframe_map import DenseFollower, live_config
+
+        return DenseFollower(self._slam.keyframes, live_config(self._slam.config.dense), on_update)
 
     def map_points(self, max_points: int = 50_000) -> FloatArray | None:
         front, T = self._front_view(), self.T_world_from_front

@@ -196,7 +196,6 @@ class RerunSink:
         application_id: str = "iloco",
         recording_id: str | None = None,
         mesh: bool = False,
-        mesh_config=None,
     ) -> None:
         rr = _require_rerun()
         self._rr = rr
@@ -243,7 +242,7 @@ class RerunSink:
         self.worker = LatestWorker("iloco-rerun") if background else None
         #: The live dense map (``mesh``): a :class:`iloco.mapping.keyframe_map.DenseFollower`
         #: on the session's keyframe store, started at the first fused estimate.
-        self.mesh, self.mesh_config = mesh, mesh_config
+        self.mesh = mesh
         self._follower = None
         self.counts["mesh"] = 0
         self._log_static()
@@ -447,14 +446,12 @@ class RerunSink:
                 self.counts["map"] += 1
 
     def _start_mesh(self, view) -> None:
-        store = getattr(view, "keyframe_store", None)
-        if store is None:  # a front end alone keeps no keyframes
+        follow = getattr(view, "follow_dense_map", None)
+        if follow is None:  # a front end alone keeps no keyframes
             self.mesh = False
             return
-        from iloco.mapping.keyframe_map import DenseFollower, live_config
-
-        config = live_config(self.mesh_config)
-        self._follower = DenseFollower(store, config, on_update=self._log_mesh)
+        # The estimator's read model starts it (this sink imports no estimator part).
+        self._follower = follow(self._log_mesh)
 
     def _log_mesh(self, mesh, cost=None) -> None:
         """The dense map as it is now (from the follower's thread; rerun's stream takes logs

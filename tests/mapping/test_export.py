@@ -10,6 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
+from iloco.optional import MissingPart, require
+
+try:  # the dense extra (Open3D) and its system libraries; without them, say what mends it
+    require("dense", "the dense map's tests")
+except MissingPart as err:
+    pytest.skip(str(err), allow_module_level=True)
+
 from iloco.config import DenseMapConfig
 from iloco.geometry import invert_pose, transform_points
 from iloco.mapping.export import (

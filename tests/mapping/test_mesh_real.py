@@ -6,7 +6,15 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
+
+from iloco.optional import MissingPart, require
+
+try:  # the dense extra (Open3D) and its system libraries; without them, say what mends it
+    require("dense", "the dense map's tests")
+except MissingPart as err:
+    pytest.skip(str(err), allow_module_level=True)
 
 from iloco.cli import app
 

@@ -12,6 +12,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from iloco.optional import MissingPart, require
+
+try:  # the dense extra (Open3D) and its system libraries; without them, say what mends it
+    require("dense", "the dense map's tests")
+except MissingPart as err:
+    pytest.skip(str(err), allow_module_level=True)
+
 from iloco.cli import app
 from iloco.config import DenseMapConfig
 from iloco.eval.mesh import mesh_difference

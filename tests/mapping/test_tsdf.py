@@ -6,6 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from iloco.optional import MissingPart, require
+
+try:  # the dense extra (Open3D) and its system libraries; without them, say what mends it
+    require("dense", "the dense map's tests")
+except MissingPart as err:
+    pytest.skip(str(err), allow_module_level=True)
+
 from iloco.config import DenseMapConfig
 from iloco.eval.mesh import distance_to_mesh
 from iloco.geometry import se3_exp
