@@ -143,13 +143,13 @@ class DenseTenant:
 class DenseFollower:
     """The session's dense map kept up to date beside tracking.
 
-    Every ``update_period_s`` (on a thread of its own) it hands the keyframes whose pictures
-    are on disk to a :class:`DenseTenant` on a worker (``dense.live_executor``: a process by
-    default), and, after a "graph moved" event that moved a fused keyframe by more than
-    ``refuse_above_voxels`` voxels, asks it to fuse everything again at the new poses; then
-    asks for the mesh, and hands it to ``on_update(mesh, cost)`` when it comes (a viewer
-    shows it). :meth:`final` is the map with every keyframe at the poses of now; :meth:`close`
-    stops it.
+    Every ``update_period_s``, and at once after a "graph moved" event (on a thread of its
+    own), it hands the keyframes whose pictures are on disk to a :class:`DenseTenant` on a
+    worker (``dense.live_executor``: a process by default), and, when a fused keyframe's pose
+    (``pose_of``) moved by more than ``refuse_above_voxels`` voxels, asks it to fuse
+    everything again at the new poses; then asks for the mesh, and hands it to
+    ``on_update(mesh, cost)`` when it comes (a viewer shows it). :meth:`final` is the map
+    with every keyframe at the poses of now; :meth:`close` stops it.
     """
 
     def __init__(
@@ -157,10 +157,14 @@ class DenseFollower:
         store: KeyframeStore,
         config: DenseMapConfig | None = None,
         on_update: Callable[[Mesh, FusionCost], None] | None = None,
+        pose_of: Callable[[int], FloatArray] | None = None,
     ) -> None:
         from iloco.workers import BackEndWorker
 
         self.store = store
+        #: A keyframe's pose as the map shows it (the store's optimised one by default; a
+        #: session found in a saved map shows it in the map's frame).
+        self.pose_of = pose_of or store.pose
         self.config = config or DenseMapConfig()
         self.period_s = self.config.update_period_s
         self.refuse_above_m = self.config.refuse_above_voxels * self.config.voxel_m
@@ -177,7 +181,7 @@ class DenseFollower:
         )  # fmt: skip
         self._asked = 0
         self._next = 0  # the next keyframe index to look at
-        self._moved = threading.Event()
+        self._wake = threading.Event()  # a "graph moved" event: update now, not next period
         self._stop = threading.Event()
         self._lock = threading.Lock()  # one step at a time (its thread and the final call)
         store.on_graph_moved(self._graph_moved)
@@ -185,10 +189,14 @@ class DenseFollower:
         self._thread.start()
 
     def _graph_moved(self, event: GraphMoved) -> None:
-        self._moved.set()
+        self._wake.set()
 
     def _loop(self) -> None:
-        while not self._stop.wait(self.period_s):
+        while True:
+            self._wake.wait(self.period_s)
+            self._wake.clear()
+            if self._stop.is_set():
+                return
             try:
                 self.step()
             except Exception:  # the map must never stop the session
@@ -201,10 +209,9 @@ class DenseFollower:
         with self._lock:
             if self._worker.dead:  # its death was logged: the live map stops there
                 return False
-            sent = False
-            if self._moved.is_set():
-                self._moved.clear()
-                sent |= self._refuse_if_moved()
+            # Every step, not only after a "graph moved" event: the smoother's refinements
+            # and a saved map found move the poses too (a few hundred small products).
+            sent = self._refuse_if_moved()
             images = self.store.images
             while images is not None and self._next < len(self.store):
                 kf = self.store[self._next]
@@ -215,7 +222,7 @@ class DenseFollower:
                             self._next += 1
                             continue
                         break  # not written yet: next time
-                    T = self.store.pose(kf.index)
+                    T = self.pose_of(kf.index)
                     self._worker.call("add", kf.index, str(path), T)
                     self.poses[kf.index] = T
                     sent = True
@@ -237,7 +244,7 @@ class DenseFollower:
             self.on_update(mesh, self.cost)
 
     def _refuse_if_moved(self) -> bool:
-        poses = {key: self.store.pose(key) for key in self.poses}
+        poses = {key: self.pose_of(key) for key in self.poses}
         if max_shift(self.poses, poses) <= self.refuse_above_m:
             return False
         self._worker.call("refuse", poses)
@@ -249,7 +256,6 @@ class DenseFollower:
         """The map with every keyframe, at the poses of now (waited for)."""
         if self.store.images is not None:
             self.store.images.flush()
-        self._moved.set()
         with self._lock:
             if not self._worker.dead:
                 self._asked += 1
@@ -259,6 +265,7 @@ class DenseFollower:
 
     def close(self) -> None:
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=30)
         self._worker.close()
 

@@ -76,7 +76,14 @@ class SlamReadModel:
         its thread; the caller closes it)."""
         from iloco.mapping.keyframe_map import DenseFollower, live_config
 
-        return DenseFollower(self._slam.keyframes, live_config(self._slam.config.dense), on_update)
+        slam, store = self._slam, self._slam.keyframes
+
+        def pose_of(index: int) -> FloatArray:  # in a saved map's frame once found in one
+            T = getattr(slam, "T_map_from_session", None)
+            return store.pose(index) if T is None else T @ store.pose(index)
+
+        config = live_config(slam.config.dense)
+        return DenseFollower(store, config, on_update, pose_of=pose_of)
 
     def map_points(self, max_points: int = 50_000) -> FloatArray | None:
         front, T = self._front_view(), self.T_world_from_front

@@ -269,3 +269,25 @@ def test_the_follower_fuses_new_keyframes_and_fuses_again_after_a_loop(tmp_path,
     finally:
         follower.close()
         store.close()
+
+
+def test_the_follower_shows_the_map_in_the_frame_its_poses_are_given_in(tmp_path) -> None:
+    """A session found in a saved map: the live map follows ``pose_of`` (the map's frame),
+    and a change of that frame (found later) is fused again without a "graph moved" event."""
+    store = KeyframeStore(lambda index: np.eye(4), KeyframeImages(tmp_path / "pictures"))
+    frame = {"T": np.eye(4)}
+    config = DenseMapConfig(voxel_m=0.03, colour=False, update_period_s=60, live_executor="inline")
+    follower = DenseFollower(store, config, pose_of=lambda i: frame["T"] @ store.pose(i))
+    try:
+        for i in range(3):
+            store.add(i, float(i), float(i), np.eye(4), frame=_wall(float(i)))
+        store.images.flush()
+        follower.step(wait=True)
+        assert np.median(follower.mesh.vertices[:, 2]) == pytest.approx(1.5, abs=0.01)
+        frame["T"] = np.eye(4)
+        frame["T"][2, 3] = 0.3  # found in the map: its frame is 30 cm further along z
+        assert np.median(follower.final().vertices[:, 2]) == pytest.approx(1.8, abs=0.01)
+        assert follower.cost.refusions == 1
+    finally:
+        follower.close()
+        store.close()
