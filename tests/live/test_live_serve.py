@@ -17,9 +17,16 @@ from live_helpers import (
     stream_in_background,
 )
 
+from iloco.optional import MissingPart, require
 from iloco.realtime.runner import LiveRunner
 from iloco.recording import SessionReader
 from iloco.run import run_source
+
+try:  # the dense map where its extra is installed (the live session then writes mesh.ply)
+    require("dense")
+    DENSE = True
+except MissingPart:
+    DENSE = False
 
 OUTPUTS = {
     "trajectory.tum",
@@ -38,8 +45,9 @@ def test_live_slam_over_loopback_matches_the_offline_run(simulated, tmp_path):
     truth = SessionReader(simulated("room-loop", **SIM))
     reference = truth.reference()
     runner = LiveRunner(
-        server_config(tmp_path / "sessions"), "fused", slam_config(), reference=reference
-    )
+        server_config(tmp_path / "sessions"), "fused", slam_config(), reference=reference,
+        mesh=DENSE,
+    )  # fmt: skip
     estimates = []
     with runner:
         # Half the app's pace: how many frames a live run keeps follows the host's speed (on
@@ -78,6 +86,15 @@ def test_live_slam_over_loopback_matches_the_offline_run(simulated, tmp_path):
     assert summary["latency_ms"]["frame"]["count"] > 0
     phases = {e.info.get("phase") for e in estimates}
     assert phases - {"warmup"}, phases  # poses came out of the fusion while streaming
+    if DENSE:  # the session's dense map, and iloco mesh on its folder (from its recording)
+        from typer.testing import CliRunner
+
+        from iloco.cli import app
+
+        assert summary["dense"]["triangles"] > 1000 and (folder / "mesh.ply").is_file()
+        remeshed = CliRunner().invoke(app, ["mesh", str(folder), "--out", str(tmp_path / "m.ply")])
+        assert remeshed.exit_code == 0, remeshed.output
+        assert "frames fused" in remeshed.output
 
     offline = run_source(
         SessionReader(result.recording),
