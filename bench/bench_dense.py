@@ -43,6 +43,9 @@ from rich.console import Console
 from rich.table import Table
 
 from iloco import __version__
+from iloco.eval.align import Alignment
+from iloco.mapping.export import read_mesh
+from iloco.report import load_run, mesh_in_reference_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -66,9 +69,7 @@ def run_sim(case: str, seed: int, out: Path) -> dict:
     metrics = json.loads((folder / "metrics.json").read_text())
     dense = run["dense"]
     # Memory per cubic metre of the room as mapped (its box in the truth's frame).
-    from iloco.report import _mesh_in_reference_frame, _read_mesh, load_run
-
-    mesh, up = _mesh_in_reference_frame(load_run(folder), _read_mesh(folder / "mesh.ply"))
+    mesh, up = mesh_in_reference_frame(load_run(folder), read_mesh(folder / "mesh.ply"))
     box = mesh.box_size(up)
     dense["box_m"] = list(box)
     dense["memory_bytes_per_m3_box"] = dense["memory_bytes"] / float(np.prod(box))
@@ -101,9 +102,7 @@ def run_real(case: str, out: Path) -> dict:
     write_mesh(folder / "mesh-ours.ply", ours.mesh)
     write_mesh(folder / "mesh-arkit.ply", arkit.mesh)
     metrics = json.loads((folder / "metrics.json").read_text())
-    a = metrics["alignment"]
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = np.array(a["rotation"]), np.array(a["translation"])
+    T = Alignment.from_dict(metrics["alignment"]).matrix
     diff = mesh_difference(ours.mesh.transformed(T), arkit.mesh)
     dense = json.loads((folder / "run.json").read_text())["dense"]
     return {
@@ -120,10 +119,8 @@ def run_real(case: str, out: Path) -> dict:
 def write_pictures(folder: Path) -> list[Path]:
     """The room's mesh from above and in perspective (in the truth's frame), for the docs."""
     from iloco.mapping.render import png_bytes, render
-    from iloco.report import _mesh_in_reference_frame, _read_mesh, load_run
 
-    run = load_run(folder)
-    mesh, up = _mesh_in_reference_frame(run, _read_mesh(folder / "mesh.ply"))
+    mesh, up = mesh_in_reference_frame(load_run(folder), read_mesh(folder / "mesh.ply"))
     out = []
     for view in ("top", "perspective"):
         path = ROOT / "docs" / "images" / f"dense-room-{view}.png"

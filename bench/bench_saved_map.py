@@ -33,6 +33,7 @@ from rich.console import Console
 from rich.table import Table
 
 from iloco import __version__
+from iloco.eval.align import Alignment
 from iloco.eval.associate import matched_pair
 from iloco.trajectory_io import read_tum
 
@@ -49,9 +50,7 @@ def _run(args: list[str]) -> tuple[int, str, float]:
 
 def in_map_ate(first: Path, second: Path, name: str, since: float | None = None) -> float:
     """RMS position error (m) of ``second``'s poses moved by ``first``'s alignment."""
-    al = json.loads((first / "metrics.json").read_text())["alignment"]
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = np.array(al["rotation"]), np.array(al["translation"])
+    T = Alignment.from_dict(json.loads((first / "metrics.json").read_text())["alignment"]).matrix
     ref, est = matched_pair(
         read_tum(second / "reference.tum"), read_tum(second / name).transformed(T), 0.02
     )

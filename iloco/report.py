@@ -29,6 +29,7 @@ import numpy as np
 
 from iloco import run_files
 from iloco.eval import Evaluation, evaluate
+from iloco.eval.align import Alignment
 from iloco.eval.drift import DEFAULT_TIMES, DriftRow, DriftTable, drift_table, error_over_time
 from iloco.run import up_axis
 from iloco.run_files import RunFiles
@@ -982,29 +983,13 @@ def offset_section(run: RunFolder) -> str:
     return _table(["offset", "ms", "score", "pairs", "ok", "note"], rows, attrs='class="offset"')
 
 
-def _read_mesh(path: Path):
-    """The run's mesh (PLY) as :class:`iloco.mapping.tsdf.Mesh` (Open3D reads it)."""
-    from iloco.mapping.tsdf import Mesh
-    from iloco.optional import require
-
-    o3d = require("dense", "the report's mesh pictures")
-    m = o3d.io.read_triangle_mesh(str(path))
-    colours = None
-    if m.has_vertex_colors():
-        colours = np.clip(np.asarray(m.vertex_colors) * 255 + 0.5, 0, 255).astype(np.uint8)
-    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64), colours)
-
-
-def _mesh_in_reference_frame(run: RunFolder, mesh):
+def mesh_in_reference_frame(run: RunFolder, mesh):
     """The mesh moved by the run's own alignment to its reference, and the up there (the
     world's own up where there is no reference: z for gravity-aligned worlds, the first
     camera's -y otherwise)."""
     alignment = (run.metrics or {}).get("alignment")
     if isinstance(alignment, dict) and "rotation" in alignment:
-        T = np.eye(4)
-        T[:3, :3] = np.array(alignment["rotation"], dtype=float)
-        T[:3, 3] = np.array(alignment["translation"], dtype=float)
-        return mesh.transformed(T), run_up_axis(run)
+        return mesh.transformed(Alignment.from_dict(alignment).matrix), run_up_axis(run)
     world = str(
         run.summary.get("world_frame") or (run.summary.get("fused") or {}).get("world_frame")
     )
@@ -1050,9 +1035,10 @@ def dense_section(run: RunFolder) -> str:
     path = run.path / run_files.MESH
     if path.is_file():
         try:
+            from iloco.mapping.export import read_mesh
             from iloco.mapping.render import png_bytes, render
 
-            mesh, up = _mesh_in_reference_frame(run, _read_mesh(path))
+            mesh, up = mesh_in_reference_frame(run, read_mesh(path))
             parts.append(_note(f"the room's extent: {_extent_text(mesh, up)}"))
             for view, alt in (("top", "the mesh from above"), ("perspective", "the mesh")):
                 data = base64.b64encode(png_bytes(render(mesh, view, up))).decode("ascii")

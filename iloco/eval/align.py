@@ -46,6 +46,16 @@ class Alignment:
             "scale": self.scale,
         }
 
+    @classmethod
+    def from_dict(cls, data: dict) -> Alignment:
+        """The alignment :meth:`as_dict` wrote (``metrics.json``'s ``alignment``)."""
+        return cls(
+            str(data.get("method", "se3")),
+            np.asarray(data["rotation"], dtype=float),
+            np.asarray(data["translation"], dtype=float),
+            float(data.get("scale", 1.0)),
+        )
+
 
 IDENTITY = Alignment("none", np.eye(3), np.zeros(3), 1.0)
 

@@ -64,6 +64,18 @@ def decimated(mesh: Mesh, target_triangles: int) -> Mesh:
     )  # fmt: skip
 
 
+def read_mesh(path: str | Path) -> Mesh:
+    """A mesh file (PLY, OBJ, GLB: what Open3D reads) as a :class:`Mesh`, with its colours."""
+    from iloco.optional import require
+
+    o3d = require("dense", "reading a mesh")
+    m = o3d.io.read_triangle_mesh(str(path))
+    colours = None
+    if m.has_vertex_colors():
+        colours = np.clip(np.asarray(m.vertex_colors) * 255 + 0.5, 0, 255).astype(np.uint8)
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64), colours)
+
+
 def write_mesh(path: str | Path, mesh: Mesh) -> Path:
     """Write ``mesh`` as its suffix says (.ply, .obj, .glb)."""
     path = Path(path)

@@ -128,3 +128,15 @@ def test_metrics_json_has_the_documented_keys():
     assert set(d["ate"]) >= {"rmse", "mean", "median", "max", "std"}
     assert d["matched"] == len(ref)
     json.dumps(d)  # plain JSON types only
+
+
+def test_an_alignment_read_back_from_its_dict_is_the_same_transform() -> None:
+    """``metrics.json``'s ``alignment`` (what the report and the benches move meshes by)."""
+    from iloco.eval.align import Alignment
+    from iloco.geometry import se3_exp
+
+    T = se3_exp(np.array([0.2, -0.1, 0.4, 1.0, -2.0, 0.5]))
+    original = Alignment("se3", T[:3, :3], T[:3, 3], 1.0)
+    back = Alignment.from_dict(json.loads(json.dumps(original.as_dict())))
+    assert back.method == "se3" and back.scale == 1.0
+    assert np.allclose(back.matrix, T, atol=1e-12)

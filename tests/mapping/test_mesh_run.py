@@ -21,22 +21,16 @@ except MissingPart as err:
 
 from iloco.cli import app
 from iloco.config import DenseMapConfig
+from iloco.eval.align import Alignment
 from iloco.eval.mesh import mesh_difference
 from iloco.keyframes import GraphMoved, KeyframeImages, KeyframeStore
+from iloco.mapping.export import read_mesh
 from iloco.mapping.keyframe_map import DenseFollower, fuse_keyframes
-from iloco.mapping.tsdf import Mesh
 from iloco.types import Intrinsics, RgbdFrame
 
 runner = CliRunner()
 #: The saved-map tests' session (rendered once for both): fuses after its 4 s warm-up.
 SESSION = dict(duration=9.0, timing="app", fps=15.0, colour_size=(480, 270), depth_size=(240, 135))
-
-
-def _read_mesh(path) -> Mesh:
-    import open3d as o3d
-
-    m = o3d.io.read_triangle_mesh(str(path))
-    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64))
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +50,7 @@ def test_run_mesh_is_within_1_5_cm_of_the_true_surfaces_and_covers_90_percent(me
     out, output = meshed
     assert "mesh:" in output and "from the true surfaces" in output
     dense = json.loads((out / "run" / "run.json").read_text())["dense"]
-    assert _read_mesh(out / "run" / "mesh.ply").triangles.shape[0] == dense["triangles"] > 10_000
+    assert read_mesh(out / "run" / "mesh.ply").triangles.shape[0] == dense["triangles"] > 10_000
     truth = dense["truth"]
     # The must-show bounds of the 60 s room loop hold on this short piece of it too.
     assert truth["accuracy"]["median_m"] <= 0.015
@@ -81,7 +75,7 @@ def test_the_live_mesh_is_in_the_saved_viewer_recording(meshed) -> None:
             logged += [v for v in batch.column("Mesh3D:vertex_positions").to_pylist() if v]
     assert logged, "no mesh in the recording"
     final = np.array(logged[-1])
-    ours = _read_mesh(out / "run" / "mesh.ply")
+    ours = read_mesh(out / "run" / "mesh.ply")
     assert 0.05 * len(ours.vertices) < len(final) < len(ours.vertices)  # 5 cm voxels, not 2
     lo, hi = ours.extent()
     assert np.allclose(final.min(axis=0), lo, atol=0.1) and np.allclose(
@@ -102,12 +96,10 @@ def test_iloco_mesh_with_the_reference_poses_agrees_with_ours(meshed) -> None:
     args = ["mesh", str(run), "--out", str(theirs), "--trajectory", str(run / "reference.tum")]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
-    alignment = json.loads((run / "metrics.json").read_text())["alignment"]
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = np.array(alignment["rotation"]), np.array(alignment["translation"])
-    ours_mesh = _read_mesh(ours)
+    T = Alignment.from_dict(json.loads((run / "metrics.json").read_text())["alignment"]).matrix
+    ours_mesh = read_mesh(ours)
     assert 30_000 < len(ours_mesh) <= 40_000  # decimated
-    diff = mesh_difference(ours_mesh.transformed(T), _read_mesh(theirs), samples=20_000)
+    diff = mesh_difference(ours_mesh.transformed(T), read_mesh(theirs), samples=20_000)
     assert diff["median_m"] < 0.01
 
 
