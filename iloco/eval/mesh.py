@@ -104,7 +104,7 @@ def depth_agreement(
         ok = np.isfinite(d) & (d > 0) & (d <= max_depth_m)
         if frame.confidence is not None:
             ok &= frame.confidence[::stride, ::stride] >= 1
-        rays_cam = np.stack([(u[ok] - K.cx) / K.fx, (v[ok] - K.cy) / K.fy, np.ones(ok.sum())], 1)
+        rays_cam = backproject(u[ok], v[ok], np.ones(ok.sum()), K)  # z = 1: t_hit is depth
         T = np.asarray(T, dtype=float)
         dirs = rays_cam @ T[:3, :3].T  # unnormalised: t_hit is then the depth along z
         origins = np.broadcast_to(T[:3, 3], dirs.shape)

@@ -212,17 +212,6 @@ class TsdfVolume:
         normals = m.vertex.normals.numpy().astype(float) if "normals" in m.vertex else None
         return Mesh(vertices, triangles, colours, normals)
 
-    def points(self) -> tuple[FloatArray, NDArray[np.uint8] | None]:
-        """The surface as points (cheaper than a mesh: what a live view shows)."""
-        if self.frames == 0:
-            return np.zeros((0, 3)), None
-        pcd = self._grid.extract_point_cloud(weight_threshold=_threshold(self.config))
-        xyz = pcd.point.positions.numpy().astype(float)
-        colours = None
-        if "colors" in pcd.point and self.config.colour:
-            colours = np.clip(pcd.point.colors.numpy() * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        return xyz, colours
-
 
 class DenseMap:
     """A TSDF volume and the poses its frames were fused with, under their keys (a keyframe's

@@ -65,11 +65,6 @@ class SlamReadModel:
     def world_frame(self) -> str:
         return self._slam.world_frame
 
-    @property
-    def keyframe_store(self) -> KeyframeStore:
-        """The session's keyframes (what the live dense map fuses, on its own thread)."""
-        return self._slam.keyframes
-
     def follow_dense_map(self, on_update):
         """Start the live dense map of the session's keyframes, at the run's live settings
         (:class:`iloco.mapping.keyframe_map.DenseFollower`: ``on_update(mesh, cost)`` from
