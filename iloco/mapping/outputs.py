@@ -60,11 +60,11 @@ def _dense_outputs(
     dense, cost = fuse_keyframes(store, config, T_out_from_world=T_map)
     if not len(dense):
         return _from_trajectory(config, metadata, evaluation, out, offset)
-    if not len(dense.mesh()):
-        return {"dense": {"mesh": None, "why": "no surface was seen by two keyframes"}}
     start = time.perf_counter()
     mesh = dense.mesh()
     extract_s = time.perf_counter() - start
+    if not len(mesh):
+        return {"dense": {"mesh": None, "why": "no surface was seen by two keyframes"}}
     path = write_mesh(Path(out) / MESH, mesh)
     report = {
         "mesh": str(path),
