@@ -172,10 +172,11 @@ def main() -> None:
         if un and "accuracy" in un:
             unf = f"{_cm(un['accuracy']['median_m'])} / {100 * un['completeness']['fraction']:.1f}"
         per_m3 = d.get("memory_bytes_per_m3_box", d.get("memory_bytes_per_m3"))
+        per_kf = d.get("integrate_ms_median", d.get("integrate_ms_mean"))  # mean: no keyframes
         table.add_row(
             r["case"], str(r.get("seed")), f"{r['ate_cm']:.2f}", str(r.get("loops", "-")),
             _cm(acc), "-" if comp is None else f"{100 * comp:.1f}", unf,
-            _cm(d["depth_agreement"]["median_m"]), f"{d['integrate_ms_median']:.1f}",
+            _cm(d["depth_agreement"]["median_m"]), f"{per_kf:.1f}",
             f"{d['extract_s']:.2f}", "-" if per_m3 is None else f"{per_m3 / 1e6:.2f}",
             _cm(r.get("ours_vs_arkit", {}).get("median_m")),
         )  # fmt: skip
