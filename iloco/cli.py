@@ -449,7 +449,8 @@ def run_command(
     mode: str | None = typer.Option(
         None,
         "--mode",
-        help="fused (visual front end + IMU in GTSAM), imu, vo (RGB-D, ICP fallback) or icp "
+        help="fused (visual front end + IMU in GTSAM), imu, vo (RGB-D, ICP fallback), icp, or "
+        "paper (the iLoco paper's own pipeline, a baseline) "
         "[default: the --config's mode, else fused].",
     ),
     out: Path = typer.Option(Path("iloco-run"), "--out", help="Folder for the outputs."),
@@ -662,7 +663,7 @@ def compare_command(
         [], "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. duration=20."
     ),
     modes: str = typer.Option(
-        "imu,vo,fused", "--modes", help="Comma-separated modes to run: imu, vo, icp, fused."
+        "imu,vo,fused", "--modes", help="Comma-separated modes to run: imu, vo, icp, fused, paper."
     ),
     seeds: str | None = typer.Option(
         None,
@@ -871,7 +872,8 @@ def serve_command(
     mode: str = typer.Option(
         "fused",
         "--mode",
-        help="SLAM run live on each session: fused, vo, icp, imu; or record (recording only).",
+        help="SLAM run live on each session: fused, vo, icp, imu, paper; or record "
+        "(recording only).",
     ),
     config: Path | None = typer.Option(
         None, "--config", "-c", help="YAML overlay of the fused mode's settings."
@@ -1038,7 +1040,9 @@ def demo_command(
     out: Path = typer.Option(Path("iloco-demo"), "--out", help="Folder for the demo's outputs."),
     duration: float = typer.Option(30.0, "--duration", help="Seconds of simulated session."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated session."),
-    mode: str = typer.Option("fused", "--mode", help="The SLAM run live: fused, vo, icp, imu."),
+    mode: str = typer.Option(
+        "fused", "--mode", help="The SLAM run live: fused, vo, icp, imu, paper."
+    ),
     speed: float = typer.Option(
         1.0, "--speed", help="The emulated phone's pace: 1 as the app streams, 2 twice as fast."
     ),

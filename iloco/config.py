@@ -27,7 +27,7 @@ from iloco.odometry.settings import (
 )
 
 #: What ``iloco run --mode`` takes.
-MODES = ("fused", "vo", "icp", "imu")
+MODES = ("fused", "vo", "icp", "imu", "paper")
 
 
 class _Model(BaseModel):
@@ -287,6 +287,42 @@ class DenseMapConfig(_Model):
     live_executor: Literal["process", "thread", "inline"] = "process"
 
 
+class PaperConfig(_Model):
+    """The iLoco paper's own pipeline (``mode: paper``, :mod:`iloco.paper`), a baseline.
+
+    Where the paper names no value, OpenCV's or GTSAM's defaults or the plainest choice;
+    each is written down with why in ``docs/benchmarks.md``.
+    """
+
+    #: ORB features per frame (OpenCV's default) and Lowe's ratio for the FLANN-LSH matches.
+    n_features: int = Field(500, ge=10)
+    ratio: float = Field(0.75, gt=0, le=1)
+    #: RANSAC + SVD on the matched 3D points: inlier distance (m), minimum inliers.
+    ransac_threshold_m: float = Field(0.05, gt=0)
+    min_inliers: int = Field(30, ge=3)
+    #: Depth of a keypoint: the depth map's nearest pixel, used between these (m).
+    min_depth_m: float = Field(0.1, ge=0)
+    max_depth_m: float = Field(10.0, gt=0)
+    #: Frames per iSAM2 update (the paper's "mini-batches"), and the extra iSAM2 updates
+    #: (Gauss-Newton steps) after the last one, for the final trajectory.
+    batch_frames: int = Field(10, ge=1)
+    final_iterations: int = Field(5, ge=0)
+    #: The VO's between-factor sigmas per frame pair (rad, m): one constant noise model.
+    vo_sigma_rotation: float = Field(0.01, gt=0)
+    vo_sigma_translation: float = Field(0.01, gt=0)
+    #: Seconds of raw IMU at the start whose mean force is taken as gravity (raw sources only:
+    #: the paper's app gave gravity-free ``userAcceleration``, integrated with gravity 0).
+    gravity_seconds: float = Field(1.0, gt=0)
+    #: Bag-of-words loop closure: every ``loop_every`` frames a keyframe joins the database;
+    #: a candidate is at least ``loop_min_age_s`` older, has a cosine similarity of at least
+    #: ``loop_similarity``, and is accepted with ``loop_min_matches`` ratio-test matches.
+    loops: bool = True
+    loop_every: int = Field(10, ge=1)
+    loop_min_age_s: float = Field(10.0, ge=0)
+    loop_similarity: float = Field(0.3, ge=0, le=1)
+    loop_min_matches: int = Field(60, ge=3)
+
+
 class SourceConfig(_Model):
     """What the run read: the source as given (a path, ``KIND:PATH`` or ``sim:SCENARIO``) and
     its own options, complete where the source knows them all (a ``sim:`` source's
@@ -301,7 +337,7 @@ class SlamConfig(_Model):
     """The whole tree: every part's settings (:class:`iloco.slam.Slam` and every front end)."""
 
     #: Which estimator runs (``iloco run --mode``): the fused SLAM or one front end alone.
-    mode: Literal["fused", "vo", "icp", "imu"] = "fused"
+    mode: Literal["fused", "vo", "icp", "imu", "paper"] = "fused"
     source: SourceConfig = Field(default_factory=SourceConfig)
 
     #: "auto": RGB-D VO when frames have colour, depth ICP when they do not.
@@ -325,6 +361,8 @@ class SlamConfig(_Model):
     icp: IcpOdometryConfig = Field(default_factory=IcpOdometryConfig)
     #: IMU dead reckoning (``mode: imu``).
     imu_odometry: ImuOdometryConfig = Field(default_factory=ImuOdometryConfig)
+    #: The iLoco paper's pipeline, a baseline (``mode: paper``).
+    paper: PaperConfig = Field(default_factory=PaperConfig)
 
 
 def for_source(config: SlamConfig, metadata: dict | None) -> SlamConfig:

@@ -59,6 +59,10 @@ def make_front_end(
         from iloco.slam import Slam
 
         return Slam(config, metadata=metadata)
+    if mode == "paper":
+        from iloco.paper import PaperSlam
+
+        return PaperSlam(config, metadata=metadata)
     from iloco.odometry.factory import make_odometry
 
     return make_odometry(mode, config)
