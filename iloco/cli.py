@@ -229,25 +229,9 @@ _NO_LOOPS_HELP = "Turn loop closing off, for comparison."
 
 def _switches(slam_config, no_local_ba: bool, no_loops: bool):
     """``slam_config`` (None: the defaults) with the local BA and loop closing off when asked."""
-    cfg = _local_ba(slam_config, no_local_ba)
-    if not no_loops:
-        return cfg
-    from iloco.config import SlamConfig
+    from iloco.config import switched
 
-    cfg = cfg or SlamConfig()
-    return cfg.model_copy(update={"loops": cfg.loops.model_copy(update={"enabled": False})})
-
-
-def _local_ba(slam_config, off: bool):
-    """``slam_config`` (None: the defaults) with the VO's local BA off when asked."""
-    if not off:
-        return slam_config
-    from dataclasses import replace
-
-    from iloco.config import SlamConfig
-
-    cfg = slam_config or SlamConfig()
-    return cfg.model_copy(update={"vo": replace(cfg.vo, local_ba=False)})
+    return switched(slam_config, local_ba=not no_local_ba, loops=not no_loops)
 
 
 def _print_info(summary: dict) -> None:

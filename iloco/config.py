@@ -398,6 +398,23 @@ def for_source(config: SlamConfig, metadata: dict | None) -> SlamConfig:
     )
 
 
+def switched(
+    config: SlamConfig | None, local_ba: bool = True, loops: bool = True
+) -> SlamConfig | None:
+    """``config`` (None: the defaults) with the VO's local BA and/or loop closing turned off
+    (``--no-local-ba``, ``--no-loops``); None when both stay on and none was given."""
+    if local_ba and loops:
+        return config
+    config = config or SlamConfig()
+    if not local_ba:
+        config = config.model_copy(update={"vo": replace(config.vo, local_ba=False)})
+    if not loops:
+        config = config.model_copy(
+            update={"loops": config.loops.model_copy(update={"enabled": False})}
+        )
+    return config
+
+
 def _merge(base: dict, overlay: dict) -> dict:
     out = dict(base)
     for key, value in overlay.items():
