@@ -300,6 +300,11 @@ class PaperConfig(_Model):
     #: RANSAC + SVD on the matched 3D points: inlier distance (m), minimum inliers.
     ransac_threshold_m: float = Field(0.05, gt=0)
     min_inliers: int = Field(30, ge=3)
+    #: A step faster than a hand moves a phone (m/s, rad/s over the frame interval) is refused
+    #: as a failed step: not in the paper, but without it a nearly planar view's RANSAC
+    #: accepts 180-degree flips (seen on the room loop's seed 2, 38-54 inliers each).
+    max_speed_m_s: float = Field(3.0, gt=0)
+    max_rate_rad_s: float = Field(6.0, gt=0)
     #: Depth of a keypoint: the depth map's nearest pixel, used between these (m).
     min_depth_m: float = Field(0.1, ge=0)
     max_depth_m: float = Field(10.0, gt=0)

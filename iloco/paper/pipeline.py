@@ -34,6 +34,7 @@ from iloco.paper.visual_odometry import (
     estimate_motion,
     frame_features,
     orb_extractor,
+    plausible_step,
 )
 from iloco.types import Event, ImuSample, RgbdFrame, Trajectory
 
@@ -111,7 +112,13 @@ class PaperSlam:
         self._flushed = -1  # the newest node in the graph
         self._anchor = np.eye(4)  # its pose at the last batch
         self._since_anchor = np.eye(4)  # VO motion since it
-        self.counts = {"frames": 0, "vo_failed": 0, "batches": 0, "keyframes": 0}
+        self.counts = {
+            "frames": 0,
+            "vo_failed": 0,
+            "vo_implausible": 0,
+            "batches": 0,
+            "keyframes": 0,
+        }
 
     # --- the Estimator protocol -----------------------------------------------------------
 
@@ -194,6 +201,11 @@ class PaperSlam:
             motion, _ = estimate_motion(
                 self._prev, features, s.ratio, s.ransac_threshold_m, s.min_inliers, self._rng
             )
+            if motion is not None and not plausible_step(
+                motion.T_a_from_b, frame.t - self._prev.t, s.max_speed_m_s, s.max_rate_rad_s
+            ):
+                motion = None
+                self.counts["vo_implausible"] += 1
             if motion is None:
                 self.counts["vo_failed"] += 1
         T_rel = None if motion is None else motion.T_a_from_b

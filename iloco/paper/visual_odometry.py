@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from iloco.geometry import backproject
+from iloco.geometry import backproject, rotation_angle
 from iloco.odometry.pose_solvers import ransac_rigid
 from iloco.types import RgbdFrame
 
@@ -123,3 +123,12 @@ def estimate_motion(
     if fit is None or fit.n_inliers < min_inliers:
         return None, len(pairs)
     return Motion(fit.T, int(valid.sum()), fit.n_inliers), len(pairs)
+
+
+def plausible_step(T: FloatArray, dt: float, max_speed: float, max_rate: float) -> bool:
+    """Whether motion ``T`` over ``dt`` seconds is within a hand-held phone's speed and turn
+    rate (an interval of under 1/60 s is taken as 1/60 s: stamps jitter)."""
+    dt = max(dt, 1.0 / 60.0)
+    return bool(
+        np.linalg.norm(T[:3, 3]) <= max_speed * dt and rotation_angle(T[:3, :3]) <= max_rate * dt
+    )

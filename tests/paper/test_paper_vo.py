@@ -9,6 +9,7 @@ from iloco.paper.visual_odometry import (
     estimate_motion,
     frame_features,
     orb_extractor,
+    plausible_step,
     ratio_matches,
 )
 
@@ -80,3 +81,14 @@ def test_rendered_frame_pairs_give_the_true_motion_within_the_depth_noise(room) 
         truth = np.linalg.inv(Ta) @ Tb
         errors.append(np.linalg.norm(motion.T_a_from_b[:3, 3] - truth[:3, 3]))
     assert np.median(errors) < 0.03
+
+
+def test_a_step_no_hand_could_make_is_implausible() -> None:
+    dt = 1 / 30
+    walk = make_pose(_rotation_z(3.0), np.array([0.04, 0.0, 0.0]))  # 1.2 m/s, 90 deg/s
+    flip = make_pose(_rotation_z(175.0), np.array([0.01, 0.0, 0.0]))  # RANSAC's planar flip
+    jump = make_pose(np.eye(3), np.array([0.0, 0.0, 0.5]))  # 15 m/s
+    assert plausible_step(walk, dt, 3.0, 6.0)
+    assert not plausible_step(flip, dt, 3.0, 6.0) and not plausible_step(jump, dt, 3.0, 6.0)
+    # Jittered stamps: a step 1 ms after the last is judged over 1/60 s, not 1 ms.
+    assert plausible_step(make_pose(np.eye(3), np.array([0.03, 0.0, 0.0])), 0.001, 3.0, 6.0)
