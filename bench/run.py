@@ -50,10 +50,10 @@ class Input:
 
 INPUTS = [
     Input("room-loop", "sim:room-loop", {"duration": 60, "timing": "app"}),
-    Input("fast-turns", "sim:fast-turns", {"duration": 30, "timing": "app"}),
-    Input("textureless", "sim:textureless", {"duration": 30, "timing": "app"}),
-    Input("corridor", "sim:corridor", {"duration": 30, "timing": "app"}),
-    Input("two-rooms", "sim:two-rooms", {"duration": 30, "timing": "app"}),
+    Input("fast-turns", "sim:fast-turns", {"duration": 20, "timing": "app"}),
+    Input("textureless", "sim:textureless", {"duration": 20, "timing": "app"}),
+    Input("corridor", "sim:corridor", {"duration": 20, "timing": "app"}),
+    Input("two-rooms", "sim:two-rooms", {"duration": 20, "timing": "app"}),
     Input("stray-walk", "iphone-stray-16s", shared=True),
     Input("scanner-head-walk", "iphone-3dscanner-head", shared=True),
     Input(
@@ -115,7 +115,8 @@ def takes(method: str, streams: set[str]) -> bool:
 
 
 class _TimedSource:
-    """The source, its reading (and decoding) timed: CPU spent inside its iterator."""
+    """The source, its reading (and decoding) timed: the CPU time of the thread that runs
+    its iterator while inside it (iloco's modes read on a worker thread, the peers on this)."""
 
     def __init__(self, source) -> None:
         self._source = source
@@ -130,13 +131,13 @@ class _TimedSource:
 
         it = iter(self._source.events())
         while True:
-            t0 = time.process_time()
+            t0 = time.thread_time()
             try:
                 event = next(it)
             except StopIteration:
                 return
             finally:
-                self.read_cpu += time.process_time() - t0
+                self.read_cpu += time.thread_time() - t0
             if isinstance(event, RgbdFrame):
                 self.frames += 1
             yield event
@@ -171,7 +172,7 @@ def run_row(inp: Input, method: str) -> dict:
 
         mode = "fused" if method.startswith("fused") else method
         with tempfile.TemporaryDirectory() as out:
-            result = run_source(source, mode, out, config=_iloco_config(method), prefetch=False)
+            result = run_source(source, mode, out, config=_iloco_config(method))
             summary = json.loads((Path(out) / "run.json").read_text())
         trajectory = result.trajectory
         extra = {"paper": summary["paper"]} if "paper" in summary else {}
@@ -321,7 +322,9 @@ def main() -> None:
         methods = tuple(m for m in args.methods.split(",") if m in METHODS)
     meta = machine()
     t0 = time.perf_counter()
-    rows, skipped = [], []
+    rows: list[dict] = []
+    skipped: list[str] = []
+    text = ""
     for inp in inputs:
         if inp.shared and not (SHARED / inp.spec).is_dir():
             skipped.append(f"{inp.name}: {SHARED / inp.spec} is absent")
@@ -335,7 +338,12 @@ def main() -> None:
             rows.append(row)
             shown = row.get("error") or f"ATE {_fmt(row.get('ate_m'), 4)} m"
             print(f"{inp.name:20s} {method:18s} {shown}  ({row.get('wall_s', '?')} s)", flush=True)
-    meta["wall_s"] = time.perf_counter() - t0
+            # Written after every row: a run cut short keeps what it measured.
+            text = _write(args, rows, skipped, {**meta, "wall_s": time.perf_counter() - t0})
+    print(text if rows else "no rows ran")
+
+
+def _write(args: argparse.Namespace, rows: list[dict], skipped: list[str], meta: dict) -> str:
     add_ratios(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     name = "table-quick.json" if args.quick else "table.json"
@@ -346,7 +354,7 @@ def main() -> None:
     text = markdown(rows, skipped, meta, weak)
     if not args.quick:
         write_doc(text, args.doc)
-    print(text)
+    return text
 
 
 if __name__ == "__main__":
