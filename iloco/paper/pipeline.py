@@ -68,6 +68,12 @@ class PaperSlam:
         self.settings = config.paper
         self.imu_params = imu_params_for(config.smoother.imu, metadata or {})
         self.view = FrontEndView(self)
+        streams = (metadata or {}).get("image_streams")
+        if streams is not None and not {"colour", "depth"} <= set(streams):
+            raise ValueError(
+                "the paper's pipeline needs colour and depth; this source has "
+                + (", ".join(streams) or "no images")
+            )
         self._orb = orb_extractor(self.settings.n_features)
         s = self.settings
         self._loops = (
@@ -114,6 +120,7 @@ class PaperSlam:
         self._since_anchor = np.eye(4)  # VO motion since it
         self.counts = {
             "frames": 0,
+            "frames_skipped": 0,
             "vo_failed": 0,
             "vo_implausible": 0,
             "batches": 0,
@@ -125,6 +132,11 @@ class PaperSlam:
     def process(self, event: Event) -> PoseEstimate | None:
         if isinstance(event, ImuSample):
             self._add_imu(event)
+            return None
+        if event.colour is None or event.depth is None:
+            # Some sources have colour on some frames only (the 3D Scanner App: every third);
+            # the paper's VO has nothing to match on the others, so they are not nodes.
+            self.counts["frames_skipped"] += 1
             return None
         return self._add_frame(event)
 

@@ -51,9 +51,15 @@ def test_without_imu_it_is_its_vo_alone(simulated_frames) -> None:
     assert np.linalg.norm(trajectory.poses[-1][:3, 3] - end[:3, 3]) < 0.4
 
 
-def test_a_depth_only_frame_is_refused_clearly() -> None:
+def test_a_source_without_colour_is_refused_clearly_and_colourless_frames_are_skipped(
+    simulated_frames,
+) -> None:
     from iloco.sim.render import default_intrinsics
 
-    frame = RgbdFrame(0.0, default_intrinsics(), depth=np.ones((360, 640), np.float32))
-    with pytest.raises(ValueError, match="needs colour and depth"):
-        PaperSlam(SlamConfig()).process(frame)
+    with pytest.raises(ValueError, match="needs colour and depth; this source has depth"):
+        PaperSlam(SlamConfig(), metadata={"image_streams": ["depth", "confidence"]})
+    frames, _ = simulated_frames("room-loop", duration=10.0)
+    slam = PaperSlam(SlamConfig(), metadata={"image_streams": ["colour", "depth"]})
+    depth_only = RgbdFrame(0.01, default_intrinsics(), depth=np.ones((360, 640), np.float32))
+    assert slam.process(frames[0]) is not None and slam.process(depth_only) is None
+    assert slam.report()["paper"]["frames_skipped"] == 1 and len(slam._times) == 1
