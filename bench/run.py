@@ -32,6 +32,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from iloco.peers import PEERS, make_peer
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("ILOCO_SHARED_DATA", ROOT.parent / "shared" / "data"))
 MARKER = "<!-- bench/run.py writes below this line -->"
@@ -85,7 +87,7 @@ METHODS: dict[str, tuple[str, str]] = {
     "open3d-icp": ("depth", "peer: Open3D point-to-plane ICP"),
     "kiss-icp": ("depth", "peer: KISS-ICP on the depth as a point cloud"),
 }
-PEER_METHODS = ("open3d-rgbd", "open3d-icp", "kiss-icp")
+PEER_METHODS = tuple(PEERS)
 QUICK = [
     Input("room-loop", "sim:room-loop", {"duration": 4, "timing": "app"}),
 ]
@@ -157,13 +159,9 @@ def run_row(inp: Input, method: str) -> dict:
     source = _TimedSource(_source(inp))
     reference = source.reference()
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    events = 0
     if method in PEER_METHODS:
-        from iloco.peers import make_peer
-
         peer = make_peer(method)
         for event in source.events():
-            events += 1
             peer.process(event)
         trajectory = peer.trajectory()
         extra: dict = {}

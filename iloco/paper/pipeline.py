@@ -119,7 +119,6 @@ class PaperSlam:
         self._anchor = np.eye(4)  # its pose at the last batch
         self._since_anchor = np.eye(4)  # VO motion since it
         self.counts = {
-            "frames": 0,
             "frames_skipped": 0,
             "vo_failed": 0,
             "vo_implausible": 0,
@@ -148,7 +147,7 @@ class PaperSlam:
 
     def finish(self) -> None:
         if self._pending:
-            self._flush(final=True)
+            self._flush()
         # iSAM2 takes one Gauss-Newton step per batch; a batch solve at the end would iterate
         # to convergence, so the final estimate gets a few more steps.
         for _ in range(self.settings.final_iterations):
@@ -169,6 +168,7 @@ class PaperSlam:
         loops = self._loops.counts if self._loops is not None else None
         return {
             "paper": {
+                "frames": len(self._times),
                 **self.counts,
                 "imu": bool(self._use_imu),
                 "gravity_world": None if self._gravity is None else self._gravity.tolist(),
@@ -207,7 +207,6 @@ class PaperSlam:
         features = frame_features(frame, self._orb, s.min_depth_m, s.max_depth_m)
         node = len(self._times)
         self._times.append(frame.t)
-        self.counts["frames"] += 1
         motion = None
         if self._prev is not None:
             motion, _ = estimate_motion(
@@ -292,7 +291,7 @@ class PaperSlam:
         p.setBodyPSensor(gtsam.Pose3(T_CAM_FROM_DEV))
         return p
 
-    def _flush(self, final: bool = False) -> None:
+    def _flush(self) -> None:
         s = self.settings
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()

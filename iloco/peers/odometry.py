@@ -118,11 +118,9 @@ class KissIcpOdometry(_ChainedOdometry):
         return self._emit(event.t, step if self._poses else None)
 
 
-class Open3dIcpOdometry(_ChainedOdometry):
-    """Open3D's point-to-plane ICP between consecutive depth clouds, down-sampled to the
-    voxel, normals from a hybrid radius search, the last motion as the initial guess."""
-
-    mode = "open3d-icp"
+class _Open3dOdometry(_ChainedOdometry):
+    """What both Open3D peers do: each frame made into the library's input, registered to
+    the previous one from the last motion, the step kept when Open3D reports success."""
 
     def __init__(self, settings: PeerSettings | None = None) -> None:
         super().__init__()
@@ -131,7 +129,34 @@ class Open3dIcpOdometry(_ChainedOdometry):
         self._prev = None
         self._motion = np.eye(4)
 
-    def _cloud(self, frame: RgbdFrame):
+    def _takes(self, frame: RgbdFrame) -> bool:
+        return frame.depth is not None
+
+    def _prepare(self, frame: RgbdFrame):
+        raise NotImplementedError
+
+    def _register(self, frame: RgbdFrame, current, previous) -> FloatArray | None:
+        """``T_prev_from_cur`` from the previous input to the current one, or None."""
+        raise NotImplementedError
+
+    def process(self, event: Event) -> PoseEstimate | None:
+        if not isinstance(event, RgbdFrame) or not self._takes(event):
+            return None
+        current = self._prepare(event)
+        step = None if self._prev is None else self._register(event, current, self._prev)
+        if step is not None:
+            self._motion = step
+        self._prev = current
+        return self._emit(event.t, step)
+
+
+class Open3dIcpOdometry(_Open3dOdometry):
+    """Open3D's point-to-plane ICP between consecutive depth clouds, down-sampled to the
+    voxel, normals from a hybrid radius search, the last motion as the initial guess."""
+
+    mode = "open3d-icp"
+
+    def _prepare(self, frame: RgbdFrame):
         o3d = self._o3d
         cloud = o3d.geometry.PointCloud(
             o3d.utility.Vector3dVector(depth_cloud(frame, self.settings))
@@ -142,41 +167,30 @@ class Open3dIcpOdometry(_ChainedOdometry):
         )
         return cloud
 
-    def process(self, event: Event) -> PoseEstimate | None:
-        if not isinstance(event, RgbdFrame) or event.depth is None:
+    def _register(self, frame: RgbdFrame, current, previous) -> FloatArray | None:
+        if len(current.points) < 10 or len(previous.points) < 10:
             return None
         reg = self._o3d.pipelines.registration
-        cloud = self._cloud(event)
-        step = None
-        if self._prev is not None and len(cloud.points) >= 10 and len(self._prev.points) >= 10:
-            result = reg.registration_icp(
-                cloud,
-                self._prev,
-                self.settings.icp_distance_m,
-                self._motion,
-                reg.TransformationEstimationPointToPlane(),
-            )
-            if result.fitness > 0:
-                step = np.asarray(result.transformation, dtype=float)
-                self._motion = step
-        self._prev = cloud
-        return self._emit(event.t, step)
+        result = reg.registration_icp(
+            current,
+            previous,
+            self.settings.icp_distance_m,
+            self._motion,
+            reg.TransformationEstimationPointToPlane(),
+        )
+        return np.asarray(result.transformation, dtype=float) if result.fitness > 0 else None
 
 
-class Open3dRgbdOdometry(_ChainedOdometry):
+class Open3dRgbdOdometry(_Open3dOdometry):
     """Open3D's RGB-D odometry with its hybrid (photometric + geometric) term, frame to
     frame, its default options but the depth cut-off; colour is resized to the depth map."""
 
     mode = "open3d-rgbd"
 
-    def __init__(self, settings: PeerSettings | None = None) -> None:
-        super().__init__()
-        self._o3d = require("dense", "the Open3D peers")
-        self.settings = settings or PeerSettings()
-        self._prev = None
-        self._motion = np.eye(4)
+    def _takes(self, frame: RgbdFrame) -> bool:
+        return frame.depth is not None and frame.colour is not None
 
-    def _image(self, frame: RgbdFrame):
+    def _prepare(self, frame: RgbdFrame):
         import cv2
 
         o3d = self._o3d
@@ -191,37 +205,28 @@ class Open3dRgbdOdometry(_ChainedOdometry):
             convert_rgb_to_intensity=True,
         )
 
-    def process(self, event: Event) -> PoseEstimate | None:
-        if not isinstance(event, RgbdFrame) or event.depth is None or event.colour is None:
-            return None
-        o3d = self._o3d
-        K = event.depth_intrinsics
-        camera = o3d.camera.PinholeCameraIntrinsic(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
-        image = self._image(event)
-        step = None
-        if self._prev is not None:
-            option = o3d.pipelines.odometry.OdometryOption()
-            option.depth_max = self.settings.rgbd_max_depth_m
-            ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
-                image,
-                self._prev,
-                camera,
-                self._motion,
-                o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(),
-                option,
-            )
-            if ok:
-                step = np.asarray(T, dtype=float)
-                self._motion = step
-        self._prev = image
-        return self._emit(event.t, step)
+    def _register(self, frame: RgbdFrame, current, previous) -> FloatArray | None:
+        odometry = self._o3d.pipelines.odometry
+        K = frame.depth_intrinsics
+        camera = self._o3d.camera.PinholeCameraIntrinsic(K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+        option = odometry.OdometryOption()
+        option.depth_max = self.settings.rgbd_max_depth_m
+        ok, T, _ = odometry.compute_rgbd_odometry(
+            current,
+            previous,
+            camera,
+            self._motion,
+            odometry.RGBDOdometryJacobianFromHybridTerm(),
+            option,
+        )
+        return np.asarray(T, dtype=float) if ok else None
 
 
-#: name -> (what it takes, its front end): "depth" or "colour+depth".
-PEERS: dict[str, tuple[str, Callable[[PeerSettings | None], _ChainedOdometry]]] = {
-    "open3d-rgbd": ("colour+depth", Open3dRgbdOdometry),
-    "open3d-icp": ("depth", Open3dIcpOdometry),
-    "kiss-icp": ("depth", KissIcpOdometry),
+#: name -> its front end (what each needs of a source: ``bench/run.py``'s ``METHODS``).
+PEERS: dict[str, Callable[[PeerSettings | None], _ChainedOdometry]] = {
+    "open3d-rgbd": Open3dRgbdOdometry,
+    "open3d-icp": Open3dIcpOdometry,
+    "kiss-icp": KissIcpOdometry,
 }
 
 
@@ -229,4 +234,4 @@ def make_peer(name: str, settings: PeerSettings | None = None) -> _ChainedOdomet
     """The peer called ``name`` (a key of :data:`PEERS`)."""
     if name not in PEERS:
         raise ValueError(f"unknown peer {name!r}; choose one of {', '.join(PEERS)}")
-    return PEERS[name][1](settings)
+    return PEERS[name](settings)
