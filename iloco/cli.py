@@ -621,18 +621,27 @@ def _read_map_or_none(path: Path | None):
 
 
 def _keep_web_viewer() -> None:
-    """The web viewer lives in this process: keep it up until the user is done looking."""
-    import time
+    """The web viewer lives in this process: keep it up until the user is done looking.
+
+    Ctrl-C ends the wait, and so does SIGTERM (a service manager's stop, or ``kill``): a run
+    started in the background of a script has SIGINT ignored and would otherwise stay up.
+    """
+    import signal
+    import threading
 
     from iloco.viz.rerun_sink import web_viewer_pages
 
+    done = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: done.set())
     pages = ", ".join(web_viewer_pages())
     console.print(f"the rerun web viewer stays up until Ctrl-C: {pages}", highlight=False)
     try:
-        while True:
-            time.sleep(1.0)
+        while not done.wait(1.0):
+            pass
     except KeyboardInterrupt:
         pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @app.command("compare")

@@ -41,10 +41,13 @@ def _listening(pid: int) -> set[tuple[str, int]]:
     return found
 
 
-def _run_until_viewer_waits(session: Path, out: Path, extra: list[str]) -> tuple[str, set]:
+def _run_until_viewer_waits(
+    session: Path, out: Path, extra: list[str], stop: int = signal.SIGINT
+) -> tuple[str, set]:
     """``iloco run ... --viewer web --publish jsonl,foxglove``: its output up to the wait for
     Ctrl-C, and its listening sockets while it ran (paused with SIGSTOP the moment the last
-    server's address is printed: the publishers close when the run ends); then Ctrl-C."""
+    server's address is printed: the publishers close when the run ends); then ``stop`` (Ctrl-C's
+    SIGINT, or SIGTERM), which must end the wait at once and cleanly."""
     cmd = [
         sys.executable,
         "-m",
@@ -60,8 +63,15 @@ def _run_until_viewer_waits(session: Path, out: Path, extra: list[str]) -> tuple
         *extra,
     ]
     env = {**os.environ, "COLUMNS": "250", "PYTHONUNBUFFERED": "1"}
+    # Ctrl-C reaches the run as it does from a terminal, however pytest itself was started
+    # (a background job's children inherit SIGINT ignored, and the wait would time out).
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     lines: list[str] = []
     sockets: set = set()
@@ -84,21 +94,27 @@ def _run_until_viewer_waits(session: Path, out: Path, extra: list[str]) -> tuple
         if not lines or "stays up until Ctrl-C" not in lines[-1]:
             pytest.fail("iloco run ended before the viewer's wait:\n" + "".join(lines))
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(stop)
         try:
-            proc.wait(timeout=20)
+            code = proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+            pytest.fail(f"{signal.Signals(stop).name} did not end the viewer's wait within 20 s")
+    assert code == 0, "".join(lines)
     return "".join(lines), sockets
 
 
 @pytest.mark.skipif(not NET_TCP.exists(), reason="needs Linux's /proc to list listening sockets")
-@pytest.mark.parametrize("host", [None, "127.0.0.2"])
-def test_every_output_server_listens_on_the_chosen_interface(simulated, tmp_path, host):
+@pytest.mark.parametrize(
+    ("host", "stop"),
+    [(None, signal.SIGINT), ("127.0.0.2", signal.SIGTERM)],
+    ids=["default-host-ctrl-c", "chosen-host-sigterm"],
+)
+def test_every_output_server_listens_on_the_chosen_interface(simulated, tmp_path, host, stop):
     session = simulated("room-loop", duration=2.0)
     extra = ["--output-host", host] if host else []
-    output, sockets = _run_until_viewer_waits(session, tmp_path / "run", extra)
+    output, sockets = _run_until_viewer_waits(session, tmp_path / "run", extra, stop)
     expected = host or "127.0.0.1"
     shown = "localhost" if host is None else host
     page = re.search(r"rerun web viewer: (http://\S+)", output)
