@@ -521,7 +521,9 @@ class RgbdOdometry:
             reasons.append("keyframe has no visual map")
             return
         track, why = self._track_visual(prep, kf, attempt.T_kf_from_pred, guide)
-        if track is None:
+        if track is not None:
+            self._retracker.vision_tracked()
+        else:
             reasons.append(why)
             found = self._retracker.retrack(
                 prep, kf, T_pred, guide, self._gate_px, self.timings, self._implausible

@@ -62,6 +62,24 @@ class Retracker:
         self.recent: list[Keyframe] = []
         self._previous: tuple[PreparedFrame, FloatArray] | None = None
         self._previous_ref: Keyframe | None = None
+        #: Re-tracks in a row that found nothing, and frames skipped since the last one.
+        self._failures = 0
+        self._skipped = 0
+
+    def vision_tracked(self) -> None:
+        """Vision tracked a frame against its keyframe: the next failure re-tracks at once."""
+        self._failures = self._skipped = 0
+
+    def _backing_off(self) -> bool:
+        """Whether this failed frame skips re-tracking (``retrack_backoff``)."""
+        every = self.config.retrack_backoff
+        if every <= 0 or self._failures < every:
+            return False
+        self._skipped += 1
+        if self._skipped < every:
+            return True
+        self._skipped = 0
+        return False
 
     def keyframe_replaced(self, old: Keyframe | None) -> None:
         """A new keyframe took over from ``old``: keep it among the recent ones."""
@@ -114,10 +132,11 @@ class Retracker:
         (:meth:`references`) from the predicted pose ``T_pred`` (world; guiding the
         matching when ``guide``); the first plausible track with ``retrack_min_inliers``
         wins, with its reference and which one it was. (Frames without texture never get
-        here.)"""
+        here; after ``retrack_backoff`` failures in a row only every so many do.)"""
         cfg = self.config
-        if not cfg.retrack:
+        if not cfg.retrack or self._backing_off():
             return None
+        self._failures += 1
         for name, ref in self.references(kf):
             T_ref_from_pred = invert_pose(ref.T_world_from_kf) @ T_pred
             guess = T_ref_from_pred if guide else None
@@ -126,6 +145,7 @@ class Retracker:
                 continue
             if implausible(ref.T_world_from_kf @ track.T_kf_from_cur, prep.frame.t):
                 continue
+            self._failures = 0
             return ref, track, name
         return None
 

@@ -346,6 +346,11 @@ class RgbdVoConfig:
     #: makes it the keyframe. Wide baselines need it: the keyframe falls behind.
     retrack: bool = True
     retrack_keyframes: int = 2
+    #: After this many re-tracks in a row found nothing (a stretch of plain wall, where the
+    #: frame before is as bare as this one), only every this-many-th frame is re-tracked
+    #: until vision tracks again: each failed re-track costs a full matching per reference
+    #: (on the simulator's plain wall, 199 re-tracks found 2 frames; 0: always re-track).
+    retrack_backoff: int = 3
     #: Guided matching window (px) when the caller gives a rotation hint (the gyro's rotation
     #: since the previous frame): the prediction is then wrong only by the translation.
     hint_gate_px: float = 30.0

@@ -41,3 +41,33 @@ def test_a_frame_beyond_the_keyframe_is_tracked_against_the_previous_frame(retra
     assert abs(last.T_world_from_cam[0, 3] - 2.4) < 0.02
     assert np.allclose(last.T_world_from_cam[1:3, 3], 0.0, atol=0.02)
     assert np.allclose(last.T_ref_from_cam[:3, 3], [1.2, 0.0, 0.0], atol=0.02)
+
+
+@pytest.mark.parametrize("backoff", [0, 3])
+def test_failed_retracks_in_a_row_back_off_until_vision_tracks_again(backoff):
+    """A plain wall fails every re-track: after ``retrack_backoff`` failures in a row only
+    every ``retrack_backoff``-th frame tries its references; vision tracking again (or a
+    re-track that finds one) ends the backoff at once."""
+    from iloco.odometry.rgbd_recovery import Retracker
+
+    tried: list[int] = []
+    retracker = Retracker(replace(RgbdVoConfig(), retrack_backoff=backoff))
+    frame = 0
+    retracker.references = lambda kf: tried.append(frame) or []  # every reference fails
+
+    def fail(n: int) -> None:
+        nonlocal frame
+        for _ in range(n):
+            assert retracker.retrack(None, None, np.eye(4), False, 10.0, {}, None) is None
+            frame += 1
+
+    fail(12)
+    if backoff == 0:
+        assert tried == list(range(12))
+        return
+    # Three failures, then every third frame: 5, 8, 11.
+    assert tried == [0, 1, 2, 5, 8, 11]
+    retracker.vision_tracked()
+    tried.clear()
+    fail(4)
+    assert tried == [12, 13, 14]  # at once again, then backing off
