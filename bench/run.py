@@ -161,8 +161,10 @@ def run_row(inp: Input, method: str) -> dict:
     wall0, cpu0 = time.perf_counter(), time.process_time()
     if method in PEER_METHODS:
         peer = make_peer(method)
+        stream0 = time.perf_counter()
         for event in source.events():
             peer.process(event)
+        stream_wall = time.perf_counter() - stream0
         trajectory = peer.trajectory()
         extra: dict = {}
     else:
@@ -173,6 +175,7 @@ def run_row(inp: Input, method: str) -> dict:
             result = run_source(source, mode, out, config=_iloco_config(method))
             summary = json.loads((Path(out) / "run.json").read_text())
         trajectory = result.trajectory
+        stream_wall = summary["wall_s"]  # the loop over the events, as a phone streams them
         extra = {"paper": summary["paper"]} if "paper" in summary else {}
         if method == "paper" and "imu" not in _streams(source.metadata):
             extra["note"] = "no IMU in this source: the paper's VO alone"
@@ -196,6 +199,10 @@ def run_row(inp: Input, method: str) -> dict:
         **extra,
     }
     row["x_real_time"] = round(row["session_s"] / wall, 2) if wall > 0 else None
+    # Without the start (imports, warm-up, opening the source) and the end (final solve,
+    # output files): how fast the events are taken in, which is what keeps up with a phone.
+    stream = row["session_s"] / stream_wall if stream_wall > 0 else None
+    row["x_real_time_stream"] = None if stream is None else round(stream, 2)
     if reference is None:
         row["why_no_accuracy"] = "the source has no reference"
         return row
@@ -266,8 +273,8 @@ def markdown(rows: list[dict], skipped: list[str], meta: dict, weak: dict[str, s
         if name in weak:
             out += [f"Weak reference ({weak[name]}): out of the lowest-ATE claim.", ""]
         out += [
-            "| method | ATE (m) | RPE (m/m) | drift (%) | × real time | CPU ms/frame "
-            "(read + estimator) | peak RSS (MB) | ATE / best peer |",
+            "| method | ATE (m) | RPE (m/m) | drift (%) | × real time (run / stream) "
+            "| CPU ms/frame (read + estimator) | peak RSS (MB) | ATE / best peer |",
             "|---|---|---|---|---|---|---|---|",
         ]
         for r in sorted(group, key=lambda r: (r.get("ate_m") is None, r.get("ate_m") or 0)):
@@ -284,7 +291,8 @@ def markdown(rows: list[dict], skipped: list[str], meta: dict, weak: dict[str, s
             out.append(
                 f"| {r['method']}{note} | {_fmt(r.get('ate_m'), 4)} | "
                 f"{_fmt(r.get('rpe_m_per_m'), 4)} | {_fmt(r.get('drift_percent'), 2)} | "
-                f"{_fmt(r.get('x_real_time'), 2)} | {c['total']:.1f} "
+                f"{_fmt(r.get('x_real_time'), 2)} / {_fmt(r.get('x_real_time_stream'), 2)} | "
+                f"{c['total']:.1f} "
                 f"({c['read']:.1f} + {c['estimator']:.1f}) | {r['peak_rss_mb']:.0f} | {ratio} |"
             )
         out.append("")

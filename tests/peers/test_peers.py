@@ -80,6 +80,8 @@ def test_bench_row_runs_in_its_own_process_and_is_ranked() -> None:
     assert row["frames"] == 60 and row["peak_rss_mb"] > 50
     assert row["cpu_ms_per_frame"]["total"] >= row["cpu_ms_per_frame"]["read"] > 0
     assert row["ate_m"] < 0.05  # the still start and the first steps: a few cm at most
+    # The stream's rate leaves out the start and the end, which the whole run's includes.
+    assert row["x_real_time_stream"] >= row["x_real_time"] > 0
     peer = dict(row, method="open3d-icp", ate_m=2 * row["ate_m"])
     rows = [row, peer]
     bench.add_ratios(rows)
