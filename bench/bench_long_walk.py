@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import resource
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -154,7 +155,7 @@ def run(source: str, duration: float, seed: int, size: tuple[int, int]) -> dict:
     rss = [(0.0, _rss_mb())]
     t_first = None
     next_sample = 10.0
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for event in events:
         slam.process(event)
         if t_first is None:
@@ -164,6 +165,7 @@ def run(source: str, duration: float, seed: int, size: tuple[int, int]) -> dict:
             next_sample += 10.0
     slam.finish()
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start  # every thread of this process; workers apart
     rss.append((duration, _rss_mb()))
     final, online = slam.final_trajectory(), slam.online_trajectory()
     per_frame = slam.timings()["per_frame"]
@@ -191,6 +193,9 @@ def run(source: str, duration: float, seed: int, size: tuple[int, int]) -> dict:
                 "rss_mb": rss_m[-1],
             }
         )
+    frame_cpu = np.array(
+        [r.get("front_end_cpu_ms", 0.0) + r.get("back_end_cpu_ms", 0.0) for r in per_frame]
+    )
     summary = slam.summary()
     truth_offset = metadata.get("camera_imu_offset_s")
     stages = slam.timings()["stages_ms"]
@@ -200,6 +205,13 @@ def run(source: str, duration: float, seed: int, size: tuple[int, int]) -> dict:
         "wall_s": wall,
         "real_time_factor": duration / wall,
         "frames": summary["frames"],
+        "process_cpu_ms_per_frame": 1e3 * cpu / max(summary["frames"], 1),
+        "frame_cpu_ms": {
+            "mean": float(frame_cpu.mean()),
+            "median": float(np.median(frame_cpu)),
+            "p90": float(np.percentile(frame_cpu, 90)),
+        },
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "keyframes": summary["keyframes"],
         "imu_rate_estimates": summary["imu_rate_estimates"],
         "minutes": minutes,
@@ -225,6 +237,7 @@ def main() -> None:
     parser.add_argument("--size", default="320x180", help="colour size for --source sim")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--name", help="the JSON file's name in --out (default by --source)")
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     r = run(args.source, args.duration, args.seed, size)
@@ -257,6 +270,8 @@ def main() -> None:
     )
     args.out.mkdir(parents=True, exist_ok=True)
     name = "long_walk.json" if args.source == "stand-in" else "long_walk_sim.json"
+    if args.name:
+        name = args.name
     (args.out / name).write_text(json.dumps(r, indent=1, default=float) + "\n")
 
 
