@@ -206,7 +206,11 @@ def run_row(inp: Input, method: str) -> dict:
     if reference is None:
         row["why_no_accuracy"] = "the source has no reference"
         return row
-    ev = evaluate(reference, trajectory).as_dict()
+    try:
+        ev = evaluate(reference, trajectory).as_dict()
+    except ValueError as err:  # e.g. a trajectory that never moved: nothing to align
+        row["why_no_accuracy"] = str(err)
+        return row
     row["ate_m"] = ev["ate"]["rmse"]
     row["rpe_m_per_m"] = ev["rpe"]["translation"]["rmse"]
     row["drift_percent"] = ev["rpe"].get("drift_percent")
@@ -288,6 +292,8 @@ def markdown(rows: list[dict], skipped: list[str], meta: dict, weak: dict[str, s
                 else "–"
             )
             note = f" ({r['note']})" if "note" in r else ""
+            if r.get("ate_m") is None and "why_no_accuracy" in r:
+                note += f" (no ATE: {r['why_no_accuracy']})"
             out.append(
                 f"| {r['method']}{note} | {_fmt(r.get('ate_m'), 4)} | "
                 f"{_fmt(r.get('rpe_m_per_m'), 4)} | {_fmt(r.get('drift_percent'), 2)} | "

@@ -90,6 +90,21 @@ def test_bench_row_runs_in_its_own_process_and_is_ranked() -> None:
     assert "| paper |" in text and "0.50 (open3d-icp)" in text and "- x: absent" in text
 
 
+def test_a_row_without_accuracy_says_why_in_the_table() -> None:
+    """A trajectory that never moved cannot be aligned: the row keeps its speed and memory
+    and says why it has no ATE, instead of failing."""
+    bench = _bench_run()
+    row = {
+        "input": "x", "method": "paper", "frames": 5, "x_real_time": 1.0,
+        "x_real_time_stream": 2.0, "peak_rss_mb": 300.0,
+        "cpu_ms_per_frame": {"total": 3.0, "read": 1.0, "estimator": 2.0},
+        "why_no_accuracy": "alignment is degenerate",
+    }  # fmt: skip
+    text = bench.markdown([row], [], {**bench.machine(), "wall_s": 1.0}, {})
+    assert "| paper (no ATE: alignment is degenerate) | – |" in text
+    assert "| 1.00 / 2.00 |" in text
+
+
 def test_bench_skips_what_a_source_cannot_feed() -> None:
     bench = _bench_run()
     depth_only = {"depth", "imu"}
