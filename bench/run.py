@@ -334,6 +334,10 @@ def main() -> None:
         methods = tuple(m for m in args.methods.split(",") if m in METHODS)
     meta = machine()
     t0 = time.perf_counter()
+    # Untimed, not in the table: the first run after an install (or in a new checkout)
+    # compiles the numba kernels into their cache, which every later row only loads.
+    warm = _child(QUICK[0], "fused", args.timeout)
+    print(f"warm-up row (untimed): {warm.get('error') or warm['wall_s']}", flush=True)
     rows: list[dict] = []
     skipped: list[str] = []
     text = ""

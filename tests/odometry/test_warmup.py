@@ -52,7 +52,7 @@ def test_the_warm_up_compiles_every_kernel_a_fused_run_reaches(simulated, tmp_pa
     import subprocess
     import sys
 
-    session = simulated("room-loop", duration=8.0)
+    session = simulated("room-loop", duration=10.0)  # the render other tests share
     out = subprocess.run(
         [sys.executable, "-c", _KERNELS_AFTER, str(session), str(tmp_path / "run")],
         capture_output=True,

@@ -34,7 +34,7 @@ def _run(path, workers: WorkersConfig, live: bool = False, local_ba: bool = Fals
 
 @pytest.fixture(scope="module")
 def session(simulated):
-    return simulated("room-loop", duration=12.0, timing="app")
+    return simulated("room-loop", duration=10.0, timing="app")  # shared with other tests
 
 
 @pytest.fixture(scope="module")
