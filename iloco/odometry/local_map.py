@@ -471,7 +471,14 @@ class LocalMap:
 
 def _bridge(priors, t):
     """The relative priors with the keyframe at ``t`` removed: each pair through it composed
-    (covariances added through the adjoint), the rest kept."""
+    (covariances added through the adjoint), the rest kept.
+
+    Between two keyframes only the most certain prior stays (the smallest covariance
+    determinant): a keyframe measured from two anchors gives two paths through every culled
+    keyframe, so keeping them all doubled the priors with each cull in a row (a 10-minute
+    walk's local map reached 11 GB), and the paths share measurements: fusing them would
+    count those twice.
+    """
     into = [p for p in priors if p[1] == t]
     out = [p for p in priors if p[0] == t]
     kept = [p for p in priors if p[0] != t and p[1] != t]
@@ -479,7 +486,17 @@ def _bridge(priors, t):
         for _, b_t, T_b, C_b in out:
             A = adjoint(invert_pose(T_b))
             kept.append((a_t, b_t, T_a @ T_b, A @ C_a @ A.T + C_b))
-    return kept
+    best: dict[tuple[float, float], tuple] = {}
+    for prior in kept:
+        pair = (prior[0], prior[1])
+        if pair not in best or _log_det(prior[3]) < _log_det(best[pair][3]):
+            best[pair] = prior
+    return list(best.values())
+
+
+def _log_det(covariance: FloatArray) -> float:
+    sign, value = np.linalg.slogdet(covariance)
+    return float(value) if sign > 0 else np.inf
 
 
 __all__ = ["LocalMap", "LocalMapConfig", "LocalMapUpdate"]

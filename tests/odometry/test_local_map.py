@@ -429,3 +429,28 @@ def test_the_compiled_normal_equations_are_the_residuals_derivatives():
         (bc[0], Jc.T @ W @ r0), (bp[0], Jp.T @ W @ r0),
     ):  # fmt: skip
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * np.abs(want).max())
+
+
+def test_culling_a_run_of_keyframes_keeps_one_prior_per_pair_composed_exactly():
+    """Each keyframe measured from the two before it (as the tracker's anchors do); culling
+    every keyframe between the first and the last in a row leaves one prior between them,
+    the composition of the chain, where keeping every path doubled them with each cull."""
+    from iloco.geometry import make_pose, so3_exp
+    from iloco.odometry.local_map import _bridge
+
+    rng = np.random.default_rng(3)
+    n = 14
+    poses = [make_pose(so3_exp(rng.normal(0, 0.2, 3)), rng.normal(0, 1.0, 3)) for _ in range(n)]
+    priors = []
+    for j in range(1, n):
+        for i in (j - 2, j - 1):
+            if i >= 0:
+                cov = np.diag(rng.uniform(1e-6, 1e-4, 6)) * (j - i)
+                priors.append((float(i), float(j), np.linalg.inv(poses[i]) @ poses[j], cov))
+    for t in range(1, n - 1):
+        priors = _bridge(priors, float(t))
+        # Two priors into each keyframe after the culled ones, one into the next: no growth.
+        assert len(priors) <= 2 * (n - 1 - t), (t, len(priors))
+    (prior,) = [p for p in priors if p[:2] == (0.0, float(n - 1))]
+    np.testing.assert_allclose(prior[2], np.linalg.inv(poses[0]) @ poses[-1], atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(prior[3]) > 0)
