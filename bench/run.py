@@ -198,11 +198,10 @@ def run_row(inp: Input, method: str) -> dict:
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         **extra,
     }
-    row["x_real_time"] = round(row["session_s"] / wall, 2) if wall > 0 else None
+    row["x_real_time"] = _real_time(row["session_s"], wall)
     # Without the start (imports, warm-up, opening the source) and the end (final solve,
     # output files): how fast the events are taken in, which is what keeps up with a phone.
-    stream = row["session_s"] / stream_wall if stream_wall > 0 else None
-    row["x_real_time_stream"] = None if stream is None else round(stream, 2)
+    row["x_real_time_stream"] = _real_time(row["session_s"], stream_wall)
     if reference is None:
         row["why_no_accuracy"] = "the source has no reference"
         return row
@@ -216,6 +215,11 @@ def run_row(inp: Input, method: str) -> dict:
     row["drift_percent"] = ev["rpe"].get("drift_percent")
     row["path_m"] = ev["path_length"]
     return row
+
+
+def _real_time(session_s: float, wall_s: float) -> float | None:
+    """Session seconds per wall second, to two decimals (None for no wall time)."""
+    return round(session_s / wall_s, 2) if wall_s > 0 else None
 
 
 def _child(inp: Input, method: str, timeout_s: float) -> dict:
