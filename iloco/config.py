@@ -231,8 +231,25 @@ class LoopClosingConfig(_Model):
     #: After the optimisation a loop whose chi-square (6 dof) stays above this is removed
     #: (20.1: three sigma).
     remove_chi2: float = Field(20.1, gt=0)
-    #: Place recognition from depth alone where the frames have no colour.
+    #: Place recognition from depth alone where the frames have no colour ...
     depth_only: bool = True
+    #: ... by density images of the depth's submaps (off: by nearby loops alone, below).
+    depth_places: bool = True
+    #: Depth only (RTAB-Map's proximity detection): each ``cooldown_s`` a keyframe is
+    #: registered by ICP against the old keyframe nearest its view, within ``nearby_radius_m``
+    #: and ``nearby_angle_deg`` of where the latest loop (before any: the odometry) puts it
+    #: (0: off). Within ``track_revisit_m`` of travel after a loop such a loop follows that
+    #: revisit and is handed out at once; elsewhere it is a detection to be confirmed.
+    nearby_radius_m: float = Field(0.5, ge=0)
+    nearby_angle_deg: float = Field(35.0, gt=0, le=180)
+    track_revisit_m: float = Field(3.0, ge=0)
+    #: A nearby loop's ICP pairs at least this share of its depth points: from a guess a
+    #: metre off along a wall, ICP still paired 35-42 % at a millimetre RMS ...
+    nearby_min_overlap: float = Field(0.5, gt=0, le=1)
+    #: ... and leaves at most this many directions degenerate: where ICP keeps its start, the
+    #: loop would only repeat the odometry's guess, drift and all (room loop seed 0: 4 of 21
+    #: followed loops 11-27 cm off at up to 2 such directions, none at 0).
+    nearby_max_degenerate: int = Field(0, ge=0, le=6)
 
 
 class RelocalisationConfig(_Model):

@@ -16,6 +16,16 @@ For every keyframe with pictures, in order:
    matches carries one loop's relative pose onto the other's within
    ``consistency_tolerance``. Then every detection of the chain is handed out, and the next
    ``cooldown_s`` are not verified (the loop and the local map join them to the old place).
+4. **nearby loops** (depth only; RTAB-Map's proximity detection): where the density images
+   found nothing, each ``cooldown_s`` a keyframe is registered by depth ICP against the old
+   keyframe nearest its view where the latest loop puts it (its relative pose carried on by
+   the odometry; before any loop, where the odometry itself puts it). Within
+   ``track_revisit_m`` of travel after a loop such a loop **follows** that revisit and is
+   handed out at once; elsewhere it is a detection, confirmed as the detector's are. The
+   density images ask once per submap (a handful of loops a lap, the first one a submap's
+   length into the revisit); a revisit followed this way is tied to the old map all along,
+   as vision's loops tie it. A revisit the pose graph refused a loop of is not followed
+   further (:meth:`LoopCloser.verdict`).
 
 Nothing here knows the pose graph: whether a loop fits it (chi-square, tilt) is judged where
 the graph is (:class:`iloco.slam.loop_closing.LoopClosing`). The closer reads the keyframe
@@ -27,7 +37,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import numpy as np
@@ -53,6 +63,7 @@ class CloserStats:
     candidates: int = 0
     verified: int = 0
     confirmed: int = 0
+    followed: int = 0
     unconfirmed: int = 0
     errors: int = 0
     rejections: dict[str, int] = field(default_factory=dict)
@@ -73,6 +84,7 @@ class CloserStats:
             "candidates": self.candidates,
             "verified": self.verified,
             "confirmed": self.confirmed,
+            "followed": self.followed,
             "unconfirmed": self.unconfirmed,
             "errors": self.errors,
             "rejections": dict(self.rejections),
@@ -124,6 +136,15 @@ class LoopCloser:
         self._confirmed_queries: set[int] = set()
         self._last_confirmed_t = -np.inf
         self._before: int | None = None  # the keyframe's relocalise_before
+        #: The latest loop handed out: the revisit it found is followed from it (depth only),
+        #: and where it moves the odometry's world (identity before any).
+        self._last_loop: VerifiedLoop | None = None
+        self._T_loop_from_odom = np.eye(4)
+        self._depth_keyframes: list[int] = []  # keyframes with depth, for nearby loops
+        #: Which revisit each loop handed out belongs to ((query, match) -> the query of the
+        #: detection it was followed from), and the revisits the pose graph refused.
+        self._revisit_of: dict[tuple[int, int], int] = {}
+        self._refused: set[int] = set()
         self.stats = CloserStats()
 
     def handle(self, method: str, args: tuple):
@@ -137,6 +158,8 @@ class LoopCloser:
                 return []
         if method == "report":
             return self.report()
+        if method == "verdict":
+            return self.verdict(*args)
         raise ValueError(f"the loop closer has no request {method!r}")
 
     def report(self) -> dict:
@@ -151,6 +174,31 @@ class LoopCloser:
             out["depth_places"] = self._places.info
         return out
 
+    def verdict(self, query: int, match: int, accepted: bool) -> None:
+        """What the pose graph made of loop ``query -> match``: a revisit with a loop it
+        refused (its gates, or the optimisation) is not followed any further. It comes in
+        the requests' order, so a run repeats."""
+        revisit = self._revisit_of.get((int(query), int(match)))
+        if accepted or revisit is None:
+            return
+        self._refused.add(revisit)
+        self._pending = [
+            p for p in self._pending if self._revisit_of.get((p.query, p.match)) != revisit
+        ]
+        last = self._last_loop
+        if last is not None and self._revisit_of.get((last.query, last.match)) == revisit:
+            self._follow(None)
+
+    def _follow(self, loop: VerifiedLoop | None) -> None:
+        """Follow the revisit ``loop`` found (None: none, and the odometry's world as it is)."""
+        self._last_loop = loop
+        if loop is None:
+            self._T_loop_from_odom = np.eye(4)
+            return
+        pose = self.store.pose_online
+        T_match = pose(loop.match) @ loop.T_match_from_query
+        self._T_loop_from_odom = T_match @ invert_pose(pose(loop.query))
+
     # --- one keyframe ----------------------------------------------------------------------
     def keyframe(self, index: int, relocalise_before: int | None = None) -> list[VerifiedLoop]:
         """Keyframe ``index`` is in the store: the loops confirmed by it (often none).
@@ -158,6 +206,9 @@ class LoopCloser:
         every keyframe before it is a candidate, however recent (``min_age_s`` keeps the
         tracker's own recent past out; this is not it)."""
         self._before = relocalise_before
+        last = self._last_loop
+        if relocalise_before is not None and last is not None and last.query < relocalise_before:
+            self._follow(None)  # the odometry since it crosses the loss: it carries nothing
         kf = self.store[index]
         if not kf.has_images:
             return []
@@ -168,7 +219,14 @@ class LoopCloser:
             if self.vocabulary is not None:
                 found = self._visual_loop(kf, frame)
         elif self.config.depth_only and frame.depth is not None:
-            found = self._depth_loop(kf, frame)
+            found = self._depth_loop(kf, frame) if self.config.depth_places else None
+            if found is None:
+                found, followed = self._nearby_loop(kf, frame)
+                if found is not None and followed:
+                    self._expire(index)
+                    found = replace(found, info={**found.info, "followed": True})
+                    return self._hand_out([found], followed=True)
+            self._depth_keyframes.append(kf.index)
         self._expire(index)
         if found is None:
             return []
@@ -297,6 +355,70 @@ class LoopCloser:
                 return loop, ""
         return None, why
 
+    def _nearby_loop(self, kf: Keyframe, frame) -> tuple[VerifiedLoop | None, bool]:
+        """The old keyframe nearest keyframe ``kf``'s view where the latest loop (or, before
+        any, the odometry) puts it, registered by depth ICP (module docstring, step 4), and
+        whether it follows a revisit (within ``track_revisit_m`` of the latest loop: handed
+        out at once) or is a detection of its own (confirmed as the detector's are)."""
+        cfg = self.config
+        if cfg.nearby_radius_m <= 0 or self._before is not None:
+            return None, False  # relocalising: the odometry's world is not the map's
+        if len(self.store) < cfg.min_keyframes or kf.t - self._last_confirmed_t < cfg.cooldown_s:
+            return None, False
+        last = self._last_loop
+        followed = (
+            last is not None
+            and cfg.track_revisit_m > 0
+            and self._travel(last.query, kf.index) <= cfg.track_revisit_m
+        )
+        T_pred = self._T_loop_from_odom @ self.store.pose_online(kf.index)
+        views = self._nearby(kf, T_pred)
+        loop = self._first_verified(
+            [partial(self._verify_nearby, kf, frame, m, T) for m, T in views[: cfg.max_verified]]
+        )
+        return loop, followed
+
+    def _nearby(self, kf: Keyframe, T_pred: FloatArray) -> list[tuple[Keyframe, FloatArray]]:
+        """Old keyframes (``min_age_s``, not covisible) within ``nearby_radius_m`` of the
+        predicted camera ``T_pred`` and looking within ``max_angle_deg`` of it, nearest view
+        first, each with its guess ``T_kf_from_query``."""
+        cfg = self.config
+        t_max = kf.t - cfg.min_age_s
+        old = [i for i in self._depth_keyframes if self.store[i].t <= t_max]
+        old = [i for i in old if i not in kf.covisible]
+        if not old:
+            return []
+        poses = np.array([self.store.pose_online(i) for i in old])
+        dist = np.linalg.norm(poses[:, :3, 3] - T_pred[:3, 3], axis=1)
+        cos = np.clip(poses[:, :3, 2] @ T_pred[:3, 2], -1.0, 1.0)
+        angle = np.degrees(np.arccos(cos))
+        near = np.flatnonzero((dist <= cfg.nearby_radius_m) & (angle <= cfg.nearby_angle_deg))
+        order = near[np.argsort(angle[near] / 10.0 + dist[near])]
+        return [(self.store[old[k]], invert_pose(poses[k]) @ T_pred) for k in order]
+
+    def _verify_nearby(self, kf: Keyframe, frame, match: Keyframe, T_guess: FloatArray):
+        loop, why = verify_depth(
+            kf,
+            frame,
+            match,
+            self.store.frame(match.index),
+            T_guess,
+            self.config,
+            self.icp,
+            max_degenerate=self.config.nearby_max_degenerate,
+        )
+        if loop is None:
+            return None, why
+        if loop.icp_overlap < self.config.nearby_min_overlap:
+            return None, f"nearby: ICP overlap {loop.icp_overlap:.2f}"
+        return replace(loop, info={**loop.info, "nearby": True}), ""
+
+    def _travel(self, first: int, last: int) -> float:
+        """The odometry's path length (m) from keyframe ``first`` to ``last``."""
+        pose = self.store.pose_online
+        points = np.array([pose(k)[:3, 3] for k in range(first, last + 1)])
+        return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
     def _views_of(self, cand, window_s: float = 3.0, max_angle_deg: float = 35.0, most: int = 3):
         """Keyframes near the candidate's match (in time) whose camera the guess puts closest
         to the query's view, with the guess moved to each: ``[(keyframe, T_kf_from_query)]``."""
@@ -329,13 +451,25 @@ class LoopCloser:
         if len(agreeing) + 1 < cfg.consistent_detections:
             return []
         chain = [*agreeing, loop]
+        self._pending = [p for p in self._pending if p not in chain]
+        return self._hand_out(chain)
+
+    def _hand_out(self, chain: list[VerifiedLoop], followed: bool = False) -> list[VerifiedLoop]:
+        """The loops of a confirmed ``chain`` (the last one latest; ``followed``: one loop
+        that follows the latest revisit) not handed out before; its latest stays pending
+        (the next detections may lean on it) and is the revisit followed from now on."""
+        loop = chain[-1]
+        last = self._last_loop
+        revisit = self._revisit_of[(last.query, last.match)] if followed and last else loop.query
         out = [p for p in chain if p.query not in self._confirmed_queries]
         for p in out:
             self._confirmed_queries.add(p.query)
-        self._pending = [p for p in self._pending if p not in chain]
-        # The confirmed chain's latest stays: the next detections may lean on it.
+            self._revisit_of[(p.query, p.match)] = revisit
         self._pending.append(loop)
+        self._follow(None if revisit in self._refused else loop)
         self.stats.confirmed += len(out)
+        if followed:
+            self.stats.followed += len(out)
         self._last_confirmed_t = max(self._last_confirmed_t, self.store[loop.query].t)
         return out
 

@@ -157,7 +157,11 @@ def verify_depth(
     if len(result.degenerate_directions) > max_degenerate:
         return None, "ICP degenerate"
     dt, dr = relative_motion(T_guess, result.T_ref_from_cur)
-    info = {"guess_to_icp_m": dt, "guess_to_icp_deg": float(np.degrees(dr))}
+    info = {
+        "guess_to_icp_m": dt,
+        "guess_to_icp_deg": float(np.degrees(dr)),
+        "degenerate": len(result.degenerate_directions),
+    }
     loop = VerifiedLoop(
         query.index,
         match.index,

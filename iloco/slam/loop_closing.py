@@ -159,6 +159,7 @@ class LoopClosing:
             event["rejected"] = why
             self.state.rejected[why] = self.state.rejected.get(why, 0) + 1
             self.state.records.append(LoopRecord(event, False))
+            self.worker.call("verdict", q, m, False)
             log.info("loop %d -> %d rejected by the %s gate (chi2 %.1f)", q, m, why, chi2)
             return
         self.graph.add_loop(m, q, T_dev, cov, kernel="cauchy", k=self._kernel_scale(d, cov))
@@ -242,6 +243,7 @@ class LoopClosing:
             "stamp_query": q.stamp,
             "stamp_match": m.stamp,
             "icp_overlap": round(float(loop.icp_overlap), 3),
+            "found": dict(loop.info),
             "icp_rmse_m": float(loop.icp_rmse),
             "T_match_from_query": np.asarray(loop.T_match_from_query).round(6).tolist(),
         }
@@ -258,7 +260,7 @@ class LoopClosing:
             self.T_map_from_odom = graph.pose(newest) @ invert_pose(self._odometry_pose(newest))
         self._awaiting = None
         self.store.graph_moved(GraphMoved(graph.solution_of, self._accepted, self._shift()))
-        self._mark_removed()
+        self._mark_removed(tell=True)
 
     def _shift(self) -> float:
         """The largest move of a keyframe's position since the last "graph moved"."""
@@ -270,13 +272,16 @@ class LoopClosing:
             self._seen[kf.index] = p
         return shift
 
-    def _mark_removed(self) -> None:
+    def _mark_removed(self, tell: bool = False) -> None:
+        """Loops the graph took out marked so (``tell``: and the closer told)."""
         removed = {(i, j): chi2 for i, j, chi2 in self.graph.removed_loops}
         for rec in self.state.records:
             key = (rec.event["match"], rec.event["query"])
             if rec.accepted and key in removed and not rec.event["removed"]:
                 rec.event["removed"] = True
                 rec.event["chi2_after"] = removed[key]
+                if tell:
+                    self.worker.call("verdict", key[1], key[0], False)
 
     @property
     def accepted_loops(self) -> list[dict]:

@@ -98,8 +98,10 @@ def test_a_wrong_loop_forced_into_the_graph_barely_moves_it(session, visual) -> 
 
 
 def test_loops_are_found_from_depth_alone(session) -> None:
-    """Colour dropped: the depth front end and loops from density images of the depth;
-    measured (2026-12-25): ATE 11.2 mm with 12 loops (none false) against 49.1 without."""
+    """Colour dropped: the depth front end, loops from density images of the depth and
+    nearby loops that follow the revisit; measured (2026-12-25): ATE 10.0 mm with 18 loops
+    (8 of them followed, none false) against 49.1 without (11.2 mm with 12 loops before
+    the nearby loops)."""
     source = WithoutColour(session)
     slam = _run(source)
     try:
@@ -114,4 +116,5 @@ def test_loops_are_found_from_depth_alone(session) -> None:
         plain.close()
     assert score.accepted >= 1 and score.false == 0 and score.recall == 1.0
     assert {e["method"] for e in report["events"]} == {"depth"}
+    assert report["closer"]["followed"] >= 1
     assert ate <= 0.5 * ate_plain, (ate, ate_plain)
