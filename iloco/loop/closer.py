@@ -174,6 +174,11 @@ class LoopCloser:
             out["depth_places"] = self._places.info
         return out
 
+    @property
+    def following(self) -> VerifiedLoop | None:
+        """The loop whose revisit nearby loops follow now (None: none)."""
+        return self._last_loop
+
     def verdict(self, query: int, match: int, accepted: bool) -> None:
         """What the pose graph made of loop ``query -> match``: a revisit with a loop it
         refused (its gates, or the optimisation) is not followed any further. It comes in
@@ -343,17 +348,25 @@ class LoopCloser:
     def _verify_depth(self, kf: Keyframe, frame, cand) -> tuple[VerifiedLoop | None, str]:
         """ICP of the query against the old keyframe that looks most like it: the density
         images match submaps (metres of travel), whose anchor keyframes may look elsewhere;
-        the guess carries over to its neighbours by the odometry, locally exact."""
+        the guess carries over to its neighbours by the odometry, locally exact. The first
+        view ICP pins down in every direction wins, else the one it pins down best."""
         query = self.store[cand.query_index]
         qframe = frame if query.index == kf.index else self.store.frame(query.index)
         why = "no view of the place"
+        best: VerifiedLoop | None = None
         for match, T_guess in self._views_of(cand):
             loop, why = verify_depth(
                 query, qframe, match, self.store.frame(match.index), T_guess, self.config, self.icp
             )
-            if loop is not None:
+            if loop is None:
+                continue
+            if loop.info["degenerate"] == 0:
                 return loop, ""
-        return None, why
+            # Along a degenerate direction ICP keeps the density image's guess (5-25 cm
+            # off): another view of the place may fix it.
+            if best is None or loop.info["degenerate"] < best.info["degenerate"]:
+                best = loop
+        return (best, "") if best is not None else (None, why)
 
     def _nearby_loop(self, kf: Keyframe, frame) -> tuple[VerifiedLoop | None, bool]:
         """The old keyframe nearest keyframe ``kf``'s view where the latest loop (or, before

@@ -81,3 +81,15 @@ def test_a_loop_that_tilts_a_gravity_aligned_world_fails_the_tilt_gate(closing) 
     lc.gravity_aligned = False
     lc._judge(_loop(tilted, sigma_rot=0.2))
     assert lc.graph.loops == [(2, N - 1)]
+
+
+def test_the_closer_hears_of_a_refused_loop_and_stops_following_its_revisit(closing) -> None:
+    """A loop the closer handed out and the chi-square gate refused: the verdict reaches the
+    closer (in order, on its worker), which no longer follows that revisit."""
+    lc, poses = closing
+    wrong = _loop(invert_pose(poses[2]) @ poses[N - 1] @ make_pose(t=[1.0, 0.0, 0.0]))
+    lc.closer._hand_out([wrong])
+    assert lc.closer.following is wrong
+    lc._judge(wrong)
+    assert lc.state.rejected == {"chi-square": 1}
+    assert lc.closer.following is None
