@@ -10,7 +10,7 @@ a loop section: every 15th frame, about a run's keyframe rate). Sessions and var
 - room-loop 120 s (two laps: true revisits), seeds 0-2: ``default`` (loops on), ``no-loops``,
   ``depth`` (``-o colour=false``, loops from depth alone) and ``depth-no-loops``;
 - corridor and two-rooms 60 s (two identical rooms: a loop between them is false), seeds
-  0-2, loops on.
+  0-2, loops on, with colour and from depth alone.
 
 Accuracy is what is compared here, so two runs may share the machine (``--jobs 2``); their
 wall times are then not fair. A session not yet cached is rendered first, once.
@@ -51,8 +51,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: scenario -> (duration s, variants run by default).
 SCENARIOS = {
     "room-loop": (120.0, ("default", "no-loops", "depth", "depth-no-loops")),
-    "corridor": (60.0, ("default",)),
-    "two-rooms": (60.0, ("default",)),
+    "corridor": (60.0, ("default", "depth")),
+    "two-rooms": (60.0, ("default", "depth")),
 }
 #: variant -> extra ``iloco run`` arguments.
 VARIANTS = {
