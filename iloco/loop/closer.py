@@ -181,14 +181,18 @@ class LoopCloser:
 
     def verdict(self, query: int, match: int, accepted: bool) -> None:
         """What the pose graph made of loop ``query -> match``: a revisit with a loop it
-        refused (its gates, or the optimisation) is not followed any further. It comes in
-        the requests' order, so a run repeats."""
+        refused (its gates, or the optimisation) is not followed any further, and its depth
+        detections confirm no others. It comes in the requests' order, so a run repeats."""
         revisit = self._revisit_of.get((int(query), int(match)))
         if accepted or revisit is None:
             return
         self._refused.add(revisit)
+        # Its depth detections no longer confirm others. (Vision's stay: in the corridor a
+        # true loop was confirmed by one the chi-square gate had refused, seed 0.)
         self._pending = [
-            p for p in self._pending if self._revisit_of.get((p.query, p.match)) != revisit
+            p
+            for p in self._pending
+            if p.method != "depth" or self._revisit_of.get((p.query, p.match)) != revisit
         ]
         last = self._last_loop
         if last is not None and self._revisit_of.get((last.query, last.match)) == revisit:
