@@ -229,13 +229,14 @@ class LoopCloser:
                 found = self._visual_loop(kf, frame)
         elif self.config.depth_only and frame.depth is not None:
             found = self._depth_loop(kf, frame) if self.config.depth_places else None
+            followed = False
             if found is None:
                 found, followed = self._nearby_loop(kf, frame)
-                if found is not None and followed:
-                    self._expire(index)
-                    found = replace(found, info={**found.info, "followed": True})
-                    return self._hand_out([found], followed=True)
             self._depth_keyframes.append(kf.index)
+            if found is not None and followed:
+                self._expire(index)
+                found = replace(found, info={**found.info, "followed": True})
+                return self._hand_out([found], followed=True)
         self._expire(index)
         if found is None:
             return []

@@ -150,3 +150,19 @@ def test_a_revisit_the_pose_graph_refused_is_no_longer_followed(passes, tmp_path
     assert len(closer.keyframe(PASS + 2)) == 1
     closer.handle("verdict", (first[0].query, first[0].match, False))
     assert closer.keyframe(PASS + 3) == []  # a detection again, waiting to be confirmed
+
+
+def test_a_followed_keyframe_is_itself_a_place_for_later_passes(passes, tmp_path):
+    """A third pass over the second's poses, 30 s later: its nearest old views are the
+    second pass's keyframes, which were followed, not detected (each keyframe with depth
+    becomes a place, however its own loop came)."""
+    closer = _closer(passes, tmp_path)
+    _seed_loop(closer, passes, np.eye(4))
+    assert _loops(closer, PASS + 1)
+    store = closer.store
+    for t, _, T_odom, frame in passes[PASS:]:
+        store.add(len(store), t + 30.0, t + 30.0, T_odom, frame)
+    third = [loop for k in range(2 * PASS, 3 * PASS) for loop in closer.keyframe(k)]
+    assert third and all(PASS <= loop.match < 2 * PASS for loop in third), [
+        (loop.query, loop.match) for loop in third
+    ]
