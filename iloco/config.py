@@ -244,7 +244,7 @@ class LoopClosingConfig(_Model):
     nearby_angle_deg: float = Field(35.0, gt=0, le=180)
     track_revisit_m: float = Field(3.0, ge=0)
     #: A nearby loop's ICP pairs at least this share of its depth points: from a guess a
-    #: metre off along a wall, ICP still paired 35-42 % at a millimetre RMS ...
+    #: metre off along a wall, ICP still paired 35-51 % at a millimetre RMS ...
     nearby_min_overlap: float = Field(0.5, gt=0, le=1)
     #: ... and leaves at most this many directions degenerate: where ICP keeps its start, the
     #: loop would only repeat the odometry's guess, drift and all (room loop seed 0: 4 of 21

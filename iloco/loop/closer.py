@@ -94,6 +94,12 @@ class CloserStats:
         }
 
 
+def _view_cost(angle_deg, distance_m):
+    """How far an old keyframe's view is from the query's, to rank them: the angle between
+    their optical axes, 10 deg counting as much as a metre between the cameras."""
+    return np.asarray(angle_deg) / 10.0 + np.asarray(distance_m)
+
+
 class LoopCloser:
     """Loops for the keyframes of ``store`` (see the module docstring).
 
@@ -141,6 +147,7 @@ class LoopCloser:
         self._last_loop: VerifiedLoop | None = None
         self._T_loop_from_odom = np.eye(4)
         self._depth_keyframes: list[int] = []  # keyframes with depth, for nearby loops
+        self._path: list[float] = []  # the odometry's path length to each keyframe
         #: Which revisit each loop handed out belongs to ((query, match) -> the query of the
         #: detection it was followed from), and the revisits the pose graph refused.
         self._revisit_of: dict[tuple[int, int], int] = {}
@@ -411,7 +418,7 @@ class LoopCloser:
         cos = np.clip(poses[:, :3, 2] @ T_pred[:3, 2], -1.0, 1.0)
         angle = np.degrees(np.arccos(cos))
         near = np.flatnonzero((dist <= cfg.nearby_radius_m) & (angle <= cfg.nearby_angle_deg))
-        order = near[np.argsort(angle[near] / 10.0 + dist[near])]
+        order = near[np.argsort(_view_cost(angle[near], dist[near]))]
         return [(self.store[old[k]], invert_pose(poses[k]) @ T_pred) for k in order]
 
     def _verify_nearby(self, kf: Keyframe, frame, match: Keyframe, T_guess: FloatArray):
@@ -432,10 +439,15 @@ class LoopCloser:
         return replace(loop, info={**loop.info, "nearby": True}), ""
 
     def _travel(self, first: int, last: int) -> float:
-        """The odometry's path length (m) from keyframe ``first`` to ``last``."""
+        """The odometry's path length (m) from keyframe ``first`` to ``last``: from the path
+        to each keyframe, kept as they come (a keyframe's odometry pose never changes), so
+        a session that walks on long after its last loop does not sum it again each time."""
+        path = self._path
         pose = self.store.pose_online
-        points = np.array([pose(k)[:3, 3] for k in range(first, last + 1)])
-        return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+        for k in range(len(path), last + 1):
+            step = np.linalg.norm(pose(k)[:3, 3] - pose(k - 1)[:3, 3]) if k else 0.0
+            path.append(path[-1] + float(step) if k else 0.0)
+        return path[last] - path[first]
 
     def _views_of(self, cand, window_s: float = 3.0, max_angle_deg: float = 35.0, most: int = 3):
         """Keyframes near the candidate's match (in time) whose camera the guess puts closest
@@ -456,7 +468,7 @@ class LoopCloser:
             T = invert_pose(self.store.pose_online(k)) @ T_w_anchor @ cand.T_match_from_query
             angle = float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
             if angle <= max_angle_deg:
-                scored.append((angle / 10.0 + float(np.linalg.norm(T[:3, 3])), k, T))
+                scored.append((float(_view_cost(angle, np.linalg.norm(T[:3, 3]))), k, T))
         scored.sort(key=lambda s: s[0])
         return [(self.store[k], T) for _, k, T in scored[:most]]
 
